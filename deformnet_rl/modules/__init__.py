@@ -1,0 +1,1 @@
+"""DeformNet TensorDict modules."""

@@ -1,0 +1,1 @@
+"""DeformNet TorchRL loss modules."""

@@ -1,0 +1,1 @@
+"""DeformNet task suite (gymnasium envs on simulator backends)."""
