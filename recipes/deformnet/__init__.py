@@ -1,0 +1,1 @@
+"""The DeformNet recipe: deformnet.py (hydra main), deformnet_utils.py (make_* factories), config.yaml."""

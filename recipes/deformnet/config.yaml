@@ -1,0 +1,92 @@
+# DeformNet recipe: collect -> train representation -> train dynamics -> iCEM MPC rounds -> evaluate.
+# Every key the recipe reads is declared here; task/ and preset/ files only change values, and an unknown
+# key (on the command line, with or without '+', or in a task/preset file) is an error.
+defaults:
+  - _self_          # first: task/ and preset/ override the values below
+  - task: pinch
+  - preset: cpu
+
+run_name: ${task.name}-${preset.name}-seed${seed}
+seed: 0
+device: cpu              # torch device for the models; the simulator's is env.sim_device
+output_dir: results/${run_name}
+resume: false            # continue from output_dir/checkpoint.pt (after a crash or kill)
+planner: icem            # icem | cem | mppi | random (all plan on the same world model)
+
+task:
+  name: ???              # set by task/<name>.yaml
+  env_id: ???            # gymnasium id, e.g. DeformNet/Pinch-v0
+  metrics: ???           # metrics reported in the results table
+  table_scale: {}        # metric -> factor for the table (CD and EMD x100 as in the paper's Table I)
+
+preset:
+  name: ???
+
+env:
+  preset: cpu            # deformnet_envs size preset (views, resolution, particles)
+  num_views: null        # null: the preset's
+  resolution: null
+  max_steps: 5           # primitives per episode
+  randomize_lighting: true
+  sim_device: cpu
+  num_points: 1024       # fused point cloud size (RGBDToPointCloud)
+  bounds: [[-0.1, -0.1, 0.001], [0.1, 0.1, 0.12]]  # workspace crop (metres); drops the table
+
+collect:
+  random_trajectories: 8     # paper: 100
+  rounds: 1                  # MPC data-collection rounds after the first training
+  trajectories_per_round: 2
+  buffer_size: 2000          # frames kept on disk (LazyMemmapStorage)
+
+representation:
+  deformation_dim: 64
+  appearance_dim: 16
+  updates: 300               # NeRFLoss gradient steps
+  batch_size: 4              # observations per step
+  num_rays: 512              # random rays per observation across all views
+  lr: 5.0e-4
+  num_samples: 32            # coarse samples per ray
+  num_fine_samples: 0        # hierarchical samples (0: off)
+  near: 0.15
+  far: 0.5
+  log_every: 50
+
+dynamics:
+  belief_dim: 200
+  hidden_dim: 200
+  num_categoricals: 32
+  num_classes: 32
+  updates: 300
+  batch_size: 16             # sequences per step
+  sequence_length: 4         # SliceSampler slice length
+  lr: 6.0e-4
+  kl_alpha: 0.8
+  free_nats: 1.0
+  refresh_every: 50          # re-encode the buffer's embeddings with the newest encoder every N updates
+  reward_scale: 100.0         # rewards (negative costs, metres) x this: unit-variance NLL then fits cm
+  log_every: 50
+
+planning:
+  horizon: 2
+  optim_steps: 5             # paper: 50 iterations
+  num_candidates: 64
+  top_k: 8
+  gradient_steps: 2          # iCEM gradient refinement (0: off)
+  return_threshold: null     # stop planning early once the predicted return exceeds it
+
+evaluation:
+  episodes: 2                # closed-loop episodes on the test goals (paper: 100 trajectories)
+  goal_split: test
+  video: true
+  compare_random: true       # also evaluate a uniform random policy on the same goals and seeds
+
+logger:
+  backend: wandb             # wandb | csv | none
+  mode: offline              # wandb mode: offline (default) | online
+  project: deformnet-rl
+
+hydra:
+  run:
+    dir: ${output_dir}/hydra
+  job:
+    chdir: false

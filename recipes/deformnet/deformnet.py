@@ -1,0 +1,221 @@
+"""DeformNet end to end: collect -> representation -> dynamics -> iCEM MPC rounds -> evaluate on test goals.
+
+Run ``deformnet-rl train task=pinch preset=cpu`` (or ``python recipes/deformnet/deformnet.py ...``); any
+config key can be overridden hydra-style, unknown keys are errors. ``resume=true`` continues a run that
+was killed, from its last checkpoint.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.collectors import Collector
+from torchrl.envs import TransformedEnv
+from tqdm.auto import tqdm
+
+from deformnet_rl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from deformnet_recipes.deformnet.deformnet_utils import (
+    ENV_METRICS,
+    log_scalars,
+    make_env,
+    make_logger,
+    make_losses,
+    make_policy,
+    make_replay_buffer,
+    make_representation,
+    make_world_model,
+    markdown_table,
+    refresh_embeddings,
+    storage_transform,
+    summarise,
+    validate_config,
+    with_embedding_slots,
+    write_results,
+)
+from deformnet_recipes.deformnet.evaluation import evaluate_policy, save_episode_strip
+
+
+def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: int, progress: dict, desc: str,
+            on_batch) -> None:
+    """Collect ``episodes`` trajectories with a TorchRL ``Collector`` into ``buffer`` (one per batch)."""
+    done_before = progress["collected"]
+    remaining = episodes - done_before
+    if remaining <= 0:
+        return
+    collector = Collector(env, policy, frames_per_batch=max_steps, total_frames=remaining * max_steps,
+                          split_trajs=False, reset_at_each_iter=True)
+    drop = storage_transform()
+    with tqdm(total=episodes, initial=done_before, desc=desc, unit="traj") as bar:
+        for batch in collector:
+            batch = drop(batch.exclude("state", "belief", "previous_action", ("next", "state"),
+                                       ("next", "belief"), ("next", "previous_action"), "embedding",
+                                       "goal_embedding", strict=False))
+            traj = batch.get(("collector", "traj_ids"))
+            # ids restart in every collector: offset them so that slices never join two trajectories
+            batch.set(("collector", "traj_ids"), traj - traj.min() + progress["next_traj_id"])
+            progress["next_traj_id"] = int(batch.get(("collector", "traj_ids")).max()) + 1
+            buffer.extend(with_embedding_slots(batch.cpu(), embedding_dim))
+            progress["collected"] += 1
+            bar.update(1)
+            on_batch()
+    collector.shutdown()
+
+
+@hydra.main(config_path=".", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> dict:
+    validate_config(cfg)
+    out = Path(cfg.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    timings: dict[str, float] = {}
+
+    env = make_env(cfg, goal_split="train", seed=cfg.seed)
+    encoder, renderer = make_representation(cfg, env)
+    world_model = make_world_model(cfg, encoder, env)
+    nerf_loss, dynamics_loss = make_losses(cfg, encoder, renderer, world_model)
+    rep_optim = torch.optim.Adam(nerf_loss.parameters(), lr=cfg.representation.lr)
+    dyn_optim = torch.optim.Adam(world_model.parameters(), lr=cfg.dynamics.lr)
+    sequences, frames = make_replay_buffer(cfg, out)
+    logger = make_logger(cfg, out)
+    progress = {"round": 0, "collected": 0, "next_traj_id": 0, "rep_updates": 0, "dyn_updates": 0}
+
+    def checkpoint():
+        buffer_dir = out / f"buffer_state_{progress['collected']}_{progress['round']}"
+        if not buffer_dir.exists():
+            sequences.dumps(buffer_dir)
+        save_checkpoint(
+            {"progress": dict(progress), "encoder": encoder.state_dict(), "renderer": renderer.state_dict(),
+             "world_model": world_model.state_dict(), "rep_optim": rep_optim.state_dict(),
+             "dyn_optim": dyn_optim.state_dict(), "rng": rng_state(), "buffer_dir": str(buffer_dir),
+             "config": OmegaConf.to_container(cfg, resolve=True), "timings": timings},
+            ckpt_path,
+        )
+        for old in out.glob("buffer_state_*"):
+            if old != buffer_dir and old.is_dir():
+                import shutil
+
+                shutil.rmtree(old, ignore_errors=True)
+
+    if cfg.resume and ckpt_path.exists():
+        try:
+            state = load_checkpoint(ckpt_path)
+        except CheckpointError as err:
+            raise SystemExit(f"resume=true: {err}") from err
+        encoder.load_state_dict(state["encoder"])
+        renderer.load_state_dict(state["renderer"])
+        world_model.load_state_dict(state["world_model"])
+        rep_optim.load_state_dict(state["rep_optim"])
+        dyn_optim.load_state_dict(state["dyn_optim"])
+        sequences.loads(state["buffer_dir"])
+        progress.update(state["progress"])
+        timings.update(state["timings"])
+        set_rng_state(state["rng"])
+        print(f"resumed from {ckpt_path}: {progress}")
+    elif cfg.resume:
+        print(f"resume=true but no checkpoint in {out}: starting fresh")
+
+    max_steps = cfg.env.max_steps
+    emb_dim = encoder.embedding_dim
+
+    # -- stage 1: random trajectories ------------------------------------------------------------------
+    t0 = time.perf_counter()
+    if progress["round"] == 0:
+        collect(env, None, cfg.collect.random_trajectories, max_steps, sequences, emb_dim, progress,
+                "collect (random)", checkpoint)
+    timings["collect_random"] = timings.get("collect_random", 0.0) + time.perf_counter() - t0
+
+    for round_ in range(progress["round"], cfg.collect.rounds + 1):
+        target_collected = cfg.collect.random_trajectories + round_ * cfg.collect.trajectories_per_round
+        if round_ > 0 and progress["collected"] < target_collected:
+            t0 = time.perf_counter()
+            policy = make_policy(cfg, encoder.eval(), world_model.eval(), env)
+            mpc_env = TransformedEnv(env, policy.make_tensordict_primer()) if policy is not None else env
+            collect(mpc_env, policy, target_collected, max_steps, sequences, emb_dim, progress,
+                    f"collect (round {round_}, {cfg.planner})", checkpoint)
+            timings["collect_mpc"] = timings.get("collect_mpc", 0.0) + time.perf_counter() - t0
+
+        # -- stage 2 + 3: representation and dynamics, embeddings refreshed every `refresh_every` -------
+        rep_target = (round_ + 1) * cfg.representation.updates
+        dyn_target = (round_ + 1) * cfg.dynamics.updates
+        block = cfg.dynamics.refresh_every
+        encoder.train(), renderer.train(), world_model.train()
+        bar = tqdm(total=rep_target + dyn_target, initial=progress["rep_updates"] + progress["dyn_updates"],
+                   desc=f"train (round {round_})", unit="update")
+        while progress["rep_updates"] < rep_target or progress["dyn_updates"] < dyn_target:
+            t0 = time.perf_counter()
+            n_rep = min(block, rep_target - progress["rep_updates"])
+            for _ in range(n_rep):
+                losses = nerf_loss(frames.sample())
+                rep_optim.zero_grad()
+                losses["loss_rec"].backward()
+                rep_optim.step()
+                progress["rep_updates"] += 1
+                bar.update(1)
+                if progress["rep_updates"] % cfg.representation.log_every == 0:
+                    log_scalars(logger, {"representation/loss_rec": float(losses["loss_rec"]),
+                                         "representation/psnr": float(losses["psnr"])}, progress["rep_updates"])
+                    bar.set_postfix(psnr=f"{float(losses['psnr']):.1f}")
+            timings["representation"] = timings.get("representation", 0.0) + time.perf_counter() - t0
+            t0 = time.perf_counter()
+            refresh_embeddings(sequences, encoder)
+            n_dyn = min(block, dyn_target - progress["dyn_updates"])
+            for _ in range(n_dyn):
+                batch = sequences.sample().reshape(cfg.dynamics.batch_size, cfg.dynamics.sequence_length)
+                batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg.dynamics.reward_scale)
+                losses = dynamics_loss(batch)
+                total = losses["loss_embedding"] + losses["loss_reward"] + losses["loss_kl"]
+                dyn_optim.zero_grad()
+                total.backward()
+                torch.nn.utils.clip_grad_norm_(world_model.parameters(), 100.0)
+                dyn_optim.step()
+                progress["dyn_updates"] += 1
+                bar.update(1)
+                if progress["dyn_updates"] % cfg.dynamics.log_every == 0:
+                    log_scalars(logger, {f"dynamics/{k}": float(v) for k, v in losses.items()},
+                                progress["dyn_updates"])
+                    bar.set_postfix(kl=f"{float(losses['kl']):.2f}", reward_mae=f"{float(losses['reward_mae']):.3f}")
+            timings["dynamics"] = timings.get("dynamics", 0.0) + time.perf_counter() - t0
+            checkpoint()
+        bar.close()
+        progress["round"] = round_ + 1
+        checkpoint()
+
+    # -- stage 4: closed-loop evaluation on the held-out goals ------------------------------------------
+    t0 = time.perf_counter()
+    test_env = make_env(cfg, goal_split=cfg.evaluation.goal_split, seed=cfg.seed + 1000)
+    encoder.eval(), renderer.eval(), world_model.eval()
+    methods = {"DeformNet" if cfg.planner == "icem" else f"DeformNet ({cfg.planner})":
+               make_policy(cfg, encoder, world_model, test_env)}
+    if cfg.evaluation.compare_random and cfg.planner != "random":
+        methods["Random"] = None
+    rows, results = [], {}
+    for label, policy in methods.items():
+        episodes, trajectories = evaluate_policy(test_env, policy, cfg.evaluation.episodes, max_steps,
+                                                 seed=cfg.seed + 1000, desc=f"evaluate ({label})")
+        summary = summarise(episodes, cfg.task.metrics, cfg.task.table_scale)
+        results[label] = {"summary": summary, "episodes": episodes}
+        rows.append(markdown_table(summary, label))
+        if cfg.evaluation.video and trajectories:
+            save_episode_strip(trajectories[0], out / f"episode_{label.split()[0].lower()}.png", logger=logger,
+                               tag=f"evaluation/{label}")
+    timings["evaluate"] = time.perf_counter() - t0
+    header, sep = rows[0].splitlines()[:2]
+    table = "\n".join([header, sep, *[r.splitlines()[2] for r in rows]])
+    write_results(out, results, table, timings)
+    print(f"\n{cfg.task.name} ({cfg.preset.name} preset), {cfg.evaluation.episodes} episodes on "
+          f"{cfg.evaluation.goal_split} goals:\n{table}\n")
+    print("stage wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()))
+    print(f"results: {out / 'metrics.json'}, {out / 'metrics.md'}")
+    if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "finish"):
+        logger.experiment.finish()
+    return results
+
+
+if __name__ == "__main__":
+    main()

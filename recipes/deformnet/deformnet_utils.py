@@ -1,0 +1,316 @@
+"""Factories of the DeformNet recipe: each ``make_*`` builds one part from the hydra config.
+
+The recipe (:mod:`deformnet_recipes.deformnet.deformnet`) only wires these together, so each piece can be
+reused in a loop of one's own.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import RandomSampler, SliceSampler
+from torchrl.envs import Compose, ExcludeTransform, GymEnv, InitTracker, TransformedEnv
+from torchrl.envs.gym_like import default_info_dict_reader
+from torchrl.modules import CEMPlanner, MPPIPlanner
+
+from deformnet_rl.modules.nerf import ConditionalNeRF
+from deformnet_rl.modules.pointnet import PointNetEncoder
+from deformnet_rl.modules.rendering import NeRFRenderer
+from deformnet_rl.objectives.dynamics_loss import DeformNetDynamicsLoss
+from deformnet_rl.objectives.nerf_loss import NeRFLoss
+from deformnet_rl.planners.advantage import RewardToGo
+from deformnet_rl.planners.icem import ICEMPlanner
+from deformnet_rl.planners.mpc import DeformNetMPCPolicy
+from deformnet_rl.transforms import RGBDToPointCloud
+from deformnet_rl.world_model import DeformNetLatentEnv, DeformNetWorldModel
+
+__all__ = [
+    "validate_config",
+    "make_env",
+    "make_representation",
+    "make_world_model",
+    "make_losses",
+    "make_planner",
+    "make_policy",
+    "make_replay_buffer",
+    "make_logger",
+    "refresh_embeddings",
+    "ENV_METRICS",
+]
+
+CONFIG_DIR = Path(__file__).parent
+# Metrics the task envs put in `info` (deformnet_envs.env.DeformableEnv) and the recipe reads back.
+ENV_METRICS = ("chamfer_distance", "earth_movers_distance", "soft_iou", "d2cd")
+# Entries the recipe never trains on: depth is only needed to fuse the cloud, particles only for metrics.
+_UNSTORED = ("depth", "goal_depth", "goal_rgb", "particles", "goal_particles")
+
+
+# ----------------------------------------------------------------------------------------------- config
+def _leaf_keys(cfg, prefix="") -> set[str]:
+    if isinstance(cfg, DictConfig):
+        cfg = OmegaConf.to_container(cfg, resolve=False)
+    keys = set()
+    for key, value in cfg.items():
+        if key in ("defaults", "hydra"):
+            continue
+        name = f"{prefix}{key}"
+        # table_scale is a free-form mapping metric -> factor
+        if isinstance(value, dict) and name != "task.table_scale":
+            keys |= _leaf_keys(value, name + ".")
+        else:
+            keys.add(name)
+    return keys
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Reject keys that ``config.yaml`` does not declare (typos in overrides, ``+key=...``, task files).
+
+    Hydra already rejects ``key=value`` for an unknown key; this also catches ``+key=value`` and keys
+    introduced by task/preset files, and names every offending key with the known ones nearby.
+
+    Raises:
+        ValueError: unknown keys, or a choice outside its allowed values.
+    """
+    reference = OmegaConf.load(CONFIG_DIR / "config.yaml")
+    known = _leaf_keys(reference)
+    seen = _leaf_keys(cfg)
+    unknown = sorted(seen - known)
+    if unknown:
+        sections = sorted({k.split(".")[0] for k in known})
+        raise ValueError(f"unknown config key(s) {unknown}; known sections are {sections} (see config.yaml)")
+    choices = {
+        "planner": ("icem", "cem", "mppi", "random"),
+        "logger.backend": ("wandb", "csv", "none"),
+        "logger.mode": ("offline", "online"),
+        "evaluation.goal_split": ("train", "test", "all"),
+    }
+    for key, allowed in choices.items():
+        value = OmegaConf.select(cfg, key)
+        if value not in allowed:
+            raise ValueError(f"{key}: expected one of {list(allowed)}, got {value!r}")
+    positive = ["collect.random_trajectories", "representation.batch_size", "representation.num_rays",
+                "dynamics.batch_size", "dynamics.sequence_length", "planning.horizon", "planning.optim_steps",
+                "planning.num_candidates", "planning.top_k", "evaluation.episodes", "env.num_points",
+                "env.max_steps"]
+    for key in positive:
+        value = OmegaConf.select(cfg, key)
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"{key}: expected a positive integer, got {value!r}")
+    if cfg.dynamics.sequence_length > cfg.env.max_steps:
+        raise ValueError(f"dynamics.sequence_length ({cfg.dynamics.sequence_length}) must not exceed "
+                         f"env.max_steps ({cfg.env.max_steps}): slices are taken inside episodes")
+
+
+# ------------------------------------------------------------------------------------------------ env
+def make_env(cfg: DictConfig, *, goal_split: str = "train", seed: int | None = None) -> TransformedEnv:
+    """The task env through TorchRL: ``GymEnv`` + fused point clouds (current and goal) + ``InitTracker``.
+
+    The env's metrics (``info``) are read into the tensordict, so evaluation reports the env's own numbers.
+    """
+    try:
+        import deformnet_envs  # noqa: F401  (registers the gymnasium ids)
+    except ImportError as err:
+        raise ImportError("the recipe needs the task suite: pip install -e '.[genesis]'") from err
+    import gymnasium as gym
+
+    if cfg.task.env_id not in gym.registry:
+        known = sorted(k for k in gym.registry if k.startswith("DeformNet/"))
+        raise ValueError(f"task.env_id: {cfg.task.env_id!r} is not registered; available: {known}")
+    kwargs = dict(preset=cfg.env.preset, randomize_lighting=cfg.env.randomize_lighting, goal_split=goal_split,
+                  max_steps=cfg.env.max_steps, device=cfg.env.sim_device)
+    if cfg.env.num_views is not None:
+        kwargs["num_views"] = cfg.env.num_views
+    if cfg.env.resolution is not None:
+        kwargs["resolution"] = cfg.env.resolution
+    base = GymEnv(cfg.task.env_id, **kwargs)
+    base.set_info_dict_reader(default_info_dict_reader([*ENV_METRICS, "success", "unstable"]))
+    env = TransformedEnv(
+        base,
+        Compose(
+            RGBDToPointCloud(cfg.env.num_points, bounds=[list(b) for b in cfg.env.bounds], seed=cfg.seed),
+            InitTracker(),
+        ),
+    )
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def storage_transform() -> ExcludeTransform:
+    """Drops what the trainers never read before frames go to disk."""
+    return ExcludeTransform(*_UNSTORED, *[("next", k) for k in _UNSTORED])
+
+
+# ------------------------------------------------------------------------------------ representation
+def make_representation(cfg: DictConfig, env) -> tuple[PointNetEncoder, NeRFRenderer]:
+    """PointNet encoder + conditional NeRF renderer sized by ``cfg.representation``."""
+    r = cfg.representation
+    lo, hi = np.asarray(cfg.env.bounds, dtype=np.float64)
+    center = tuple(float(c) for c in (lo + hi) / 2)
+    radius = float(np.linalg.norm(hi - lo) / 2)
+    encoder = PointNetEncoder(deformation_dim=r.deformation_dim, appearance_dim=r.appearance_dim,
+                              position_center=center, position_scale=radius / 2)
+    field = ConditionalNeRF(deformation_dim=r.deformation_dim, appearance_dim=r.appearance_dim,
+                            scene_center=center, scene_radius=radius)
+    renderer = NeRFRenderer(field, near=r.near, far=r.far, num_samples=r.num_samples,
+                            num_importance_samples=r.num_fine_samples)
+    return encoder.to(cfg.device), renderer.to(cfg.device)
+
+
+def make_world_model(cfg: DictConfig, encoder: PointNetEncoder, env) -> DeformNetWorldModel:
+    d = cfg.dynamics
+    action_dim = int(env.action_spec.shape[-1])
+    return DeformNetWorldModel(
+        embedding_dim=encoder.embedding_dim, action_dim=action_dim, belief_dim=d.belief_dim,
+        hidden_dim=d.hidden_dim, num_categoricals=d.num_categoricals, num_classes=d.num_classes,
+    ).to(cfg.device)
+
+
+def make_losses(cfg: DictConfig, encoder, renderer, world_model) -> tuple[NeRFLoss, DeformNetDynamicsLoss]:
+    nerf_loss = NeRFLoss(encoder, renderer, num_rays=cfg.representation.num_rays)
+    dynamics_loss = DeformNetDynamicsLoss(world_model, kl_alpha=cfg.dynamics.kl_alpha,
+                                          free_nats=cfg.dynamics.free_nats)
+    return nerf_loss, dynamics_loss
+
+
+# ------------------------------------------------------------------------------------------- planning
+def make_planner(cfg: DictConfig, world_model: DeformNetWorldModel, action_spec):
+    """The configured planner over the latent env of ``world_model``; ``None`` for ``planner=random``."""
+    p = cfg.planning
+    latent_env = DeformNetLatentEnv(world_model, action_spec.clone(), device=cfg.device)
+    if cfg.planner == "icem":
+        return ICEMPlanner(latent_env, p.horizon, p.optim_steps, p.num_candidates, p.top_k,
+                           grad_steps=p.gradient_steps, return_threshold=p.return_threshold,
+                           seed=cfg.seed)
+    if cfg.planner == "cem":
+        return CEMPlanner(latent_env, p.horizon, p.optim_steps, p.num_candidates, p.top_k)
+    if cfg.planner == "mppi":
+        advantage = RewardToGo()
+        return MPPIPlanner(latent_env, advantage, temperature=1.0, planning_horizon=p.horizon,
+                           optim_steps=p.optim_steps, num_candidates=p.num_candidates, top_k=p.top_k)
+    return None
+
+
+def make_policy(cfg: DictConfig, encoder, world_model, env):
+    """The MPC policy for the configured planner, or ``None`` (random actions) for ``planner=random``."""
+    planner = make_planner(cfg, world_model, env.action_spec)
+    if planner is None:
+        return None
+    encoder_module = encoder.as_tensordict_module()
+    return DeformNetMPCPolicy(encoder_module, world_model, planner)
+
+
+# ---------------------------------------------------------------------------------------------- data
+def make_replay_buffer(cfg: DictConfig, output_dir: Path) -> tuple[TensorDictReplayBuffer, TensorDictReplayBuffer]:
+    """Two views of one on-disk ``LazyMemmapStorage``: sequences for the RSSM, frames for the NeRF.
+
+    The storage lives in ``output_dir/buffer`` and survives a crash; its cursor is checkpointed.
+    """
+    scratch = output_dir / "buffer"
+    storage = LazyMemmapStorage(cfg.collect.buffer_size, scratch_dir=scratch, existsok=True)
+    d = cfg.dynamics
+    sequences = TensorDictReplayBuffer(
+        storage=storage,
+        sampler=SliceSampler(slice_len=d.sequence_length, traj_key=("collector", "traj_ids"),
+                             strict_length=True),
+        batch_size=d.batch_size * d.sequence_length,
+    )
+    frames = TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(),
+                                    batch_size=cfg.representation.batch_size)
+    return sequences, frames
+
+
+@torch.no_grad()
+def refresh_embeddings(buffer: TensorDictReplayBuffer, encoder: PointNetEncoder, chunk: int = 64) -> None:
+    """Re-encode every stored frame (current, next and goal clouds) with the current encoder.
+
+    The dynamics model trains on stored embeddings (encoder frozen, paper Sec. III-C); refreshing them on a
+    schedule keeps them in step with the newest encoder without encoding every sampled batch.
+    """
+    storage = buffer.storage
+    n = len(storage)
+    was_training = encoder.training
+    encoder.eval()
+    for start in range(0, n, chunk):
+        idx = torch.arange(start, min(n, start + chunk))
+        td = storage[idx]
+        update = TensorDict(
+            {
+                "embedding": encoder(td["point_cloud"])[0],
+                "goal_embedding": encoder(td["goal_point_cloud"])[0],
+                ("next", "embedding"): encoder(td["next", "point_cloud"])[0],
+            },
+            batch_size=[len(idx)],
+        )
+        td.update(update)
+        storage.set(idx, td)
+    encoder.train(was_training)
+
+
+def with_embedding_slots(batch: TensorDictBase, embedding_dim: int) -> TensorDictBase:
+    """Adds zero ``embedding`` entries so the memmap storage has room for them from its first write."""
+    shape = batch.batch_size
+    zeros = torch.zeros(*shape, embedding_dim)
+    batch.set("embedding", zeros)
+    batch.set("goal_embedding", zeros.clone())
+    batch.set(("next", "embedding"), zeros.clone())
+    return batch
+
+
+# ------------------------------------------------------------------------------------------- logging
+def make_logger(cfg: DictConfig, output_dir: Path):
+    """A TorchRL logger: ``WandbLogger`` (offline unless ``logger.mode=online``) or ``CSVLogger``."""
+    if cfg.logger.backend == "none":
+        return None
+    if cfg.logger.backend == "csv":
+        from torchrl.record.loggers import CSVLogger
+
+        return CSVLogger(exp_name=cfg.run_name, log_dir=str(output_dir / "logs"), video_format="mp4")
+    from torchrl.record.loggers import WandbLogger
+
+    return WandbLogger(exp_name=cfg.run_name, offline=cfg.logger.mode == "offline", project=cfg.logger.project,
+                       save_dir=str(output_dir), config=OmegaConf.to_container(cfg, resolve=True))
+
+
+def log_scalars(logger, values: dict, step: int) -> None:
+    if logger is None:
+        return
+    for key, value in values.items():
+        if isinstance(value, (int, float)) and math.isfinite(value):
+            logger.log_scalar(key, value, step=step)
+
+
+# ------------------------------------------------------------------------------------------- results
+def summarise(episodes: list[dict], metrics, scale: dict) -> dict:
+    """Mean and std over episodes of each metric's final value (scaled for the table)."""
+    out = {}
+    for name in metrics:
+        values = np.asarray([ep[name] for ep in episodes], dtype=np.float64) * float(scale.get(name, 1.0))
+        out[name] = {"mean": float(values.mean()), "std": float(values.std()), "n": int(values.size),
+                     "scale": float(scale.get(name, 1.0))}
+    return out
+
+
+def markdown_table(summary: dict, label: str) -> str:
+    names = list(summary)
+    short = {"chamfer_distance": "CD", "earth_movers_distance": "EMD", "soft_iou": "SIoU", "d2cd": "D2CD"}
+    head = "| method | " + " | ".join(
+        short.get(n, n) + (f" (x{summary[n]['scale']:g})" if summary[n]["scale"] != 1 else "") for n in names
+    ) + " |"
+    sep = "|---|" + "---|" * len(names)
+    row = f"| {label} | " + " | ".join(f"{summary[n]['mean']:.3f} ± {summary[n]['std']:.3f}" for n in names) + " |"
+    return "\n".join([head, sep, row])
+
+
+def write_results(output_dir: Path, results: dict, table: str, timings: dict) -> None:
+    """``metrics.json`` (per method: summary and episodes; stage wall times) and ``metrics.md`` (the table)."""
+    output_dir.mkdir(parents=True, exist_ok=True)
+    payload = {"methods": results, "stage_seconds": timings}
+    (output_dir / "metrics.json").write_text(json.dumps(payload, indent=2))
+    (output_dir / "metrics.md").write_text(table + "\n")

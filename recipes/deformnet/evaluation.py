@@ -1,0 +1,130 @@
+"""Closed-loop evaluation of a policy on a task env, and a picture of one episode."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchrl.envs import TransformedEnv
+from tqdm.auto import tqdm
+
+from deformnet_recipes.deformnet.deformnet_utils import ENV_METRICS
+
+__all__ = ["evaluate_policy", "save_episode_strip"]
+
+
+@torch.no_grad()
+def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, desc: str = "evaluate"):
+    """Run ``episodes`` closed-loop episodes; episode ``i`` is seeded ``seed + i`` for every policy.
+
+    The same seeds give the same goals (and lighting) to every policy compared, so rows of the results
+    table are paired. ``policy=None`` acts uniformly at random in the action space.
+
+    Returns:
+        ``(episodes, trajectories)``: per episode the env's metrics after its last step (plus ``steps``,
+        ``success``, ``unstable``), and per episode the ``(T+1, V, H, W, 3)`` views and the goal's views.
+    """
+    run_env = TransformedEnv(env, policy.make_tensordict_primer()) if policy is not None else env
+    results, trajectories = [], []
+    for i in tqdm(range(episodes), desc=desc, unit="episode"):
+        run_env.set_seed(seed + i)
+        td = run_env.rollout(max_steps, policy, break_when_any_done=True, auto_reset=True)
+        last = td[-1]["next"]
+        row = {name: float(last[name]) for name in ENV_METRICS}
+        row.update(steps=int(td.shape[0]), success=bool(last["success"]), unstable=bool(last["unstable"]),
+                   actions=td["action"].tolist())
+        results.append(row)
+        views = torch.cat([td["rgb"][:1], td["next", "rgb"]], dim=0).numpy()
+        trajectories.append({"views": views, "goal": td["goal_rgb"][0].numpy(), "metrics": row})
+    return results, trajectories
+
+
+def save_episode_strip(trajectory: dict, path: Path, *, logger=None, tag: str = "episode") -> Path:
+    """A PNG grid (rows: views, columns: steps, last column: the goal) of one episode, and a video log."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    views, goal = trajectory["views"], trajectory["goal"]
+    steps, num_views = views.shape[:2]
+    fig, axes = plt.subplots(num_views, steps + 1, figsize=(1.6 * (steps + 1), 1.6 * num_views), squeeze=False)
+    for v in range(num_views):
+        for t in range(steps):
+            axes[v, t].imshow(views[t, v])
+            if v == 0:
+                axes[v, t].set_title("start" if t == 0 else f"step {t}", fontsize=8)
+        axes[v, steps].imshow(goal[v])
+        if v == 0:
+            axes[v, steps].set_title("goal", fontsize=8)
+    for ax in axes.flat:
+        ax.set_axis_off()
+    m = trajectory["metrics"]
+    fig.suptitle(f"CD {m['chamfer_distance'] * 100:.2f} cm, SIoU {m['soft_iou']:.2f}", fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    if logger is not None:
+        # (T, C, H, W) video of the views side by side
+        frames = np.concatenate(list(views.transpose(1, 0, 2, 3, 4)), axis=2)
+        video = torch.from_numpy(frames).permute(0, 3, 1, 2)[None]
+        try:
+            logger.log_video(tag, video, fps=2)
+        except Exception as err:  # noqa: BLE001 - a missing video codec must not lose the results
+            print(f"video logging skipped ({type(err).__name__}: {err}); the PNG strip is at {path}")
+    return path
+
+
+def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
+    """Rebuild the models of a recipe checkpoint and run its closed-loop evaluation again.
+
+    ``overrides`` are ``key=value`` strings applied to the checkpoint's config; unknown keys are errors.
+    Results go to ``<checkpoint folder>/evaluate/``.
+    """
+    from omegaconf import OmegaConf
+
+    from deformnet_recipes.deformnet.deformnet_utils import (
+        make_env,
+        make_policy,
+        make_representation,
+        make_world_model,
+        markdown_table,
+        summarise,
+        validate_config,
+        write_results,
+    )
+    from deformnet_rl.checkpoint import load_checkpoint
+
+    state = load_checkpoint(checkpoint)
+    cfg = OmegaConf.create(state["config"])
+    OmegaConf.set_struct(cfg, True)
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r}: expected key=value")
+        key, value = item.split("=", 1)
+        if OmegaConf.select(cfg, key, default="__missing__") == "__missing__":
+            raise ValueError(f"unknown config key {key!r} in override {item!r}")
+        OmegaConf.update(cfg, key, OmegaConf.create({"v": value})["v"] if value else value, merge=False)
+    validate_config(cfg)
+    env = make_env(cfg, goal_split=cfg.evaluation.goal_split, seed=cfg.seed + 1000)
+    encoder, renderer = make_representation(cfg, env)
+    world_model = make_world_model(cfg, encoder, env)
+    encoder.load_state_dict(state["encoder"])
+    world_model.load_state_dict(state["world_model"])
+    encoder.eval(), world_model.eval()
+    methods = {f"DeformNet ({cfg.planner})": make_policy(cfg, encoder, world_model, env)}
+    if cfg.evaluation.compare_random and cfg.planner != "random":
+        methods["Random"] = None
+    out = Path(checkpoint).parent / "evaluate"
+    results, rows = {}, []
+    for label, policy in methods.items():
+        episodes, _ = evaluate_policy(env, policy, cfg.evaluation.episodes, cfg.env.max_steps,
+                                      seed=cfg.seed + 1000, desc=f"evaluate ({label})")
+        summary = summarise(episodes, cfg.task.metrics, cfg.task.table_scale)
+        results[label] = {"summary": summary, "episodes": episodes}
+        rows.append(markdown_table(summary, label))
+    table = "\n".join([*rows[0].splitlines()[:2], *[r.splitlines()[2] for r in rows]])
+    write_results(out, results, table, {})
+    print(table)
+    return results

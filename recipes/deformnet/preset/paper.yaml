@@ -1,0 +1,33 @@
+# @package _global_
+# The paper's sizes (Sec. IV "Training Details"): 8 views of 256x256 RGB-D for the point clouds and
+# 128x128 RGB for the NeRF, 100 random trajectories, iCEM with 50 iterations, new data every 1000 epochs,
+# embeddings refreshed every 50 epochs. Meant for a GPU (device=cuda env.sim_device=cuda).
+preset:
+  name: paper
+env:
+  preset: paper
+  num_points: 2048
+collect:
+  random_trajectories: 100
+  rounds: 5
+  trajectories_per_round: 20
+  buffer_size: 100000
+representation:
+  updates: 1000
+  batch_size: 8
+  num_rays: 4096
+  num_samples: 64
+  num_fine_samples: 64
+dynamics:
+  updates: 1000
+  batch_size: 50
+  sequence_length: 5
+  refresh_every: 50
+planning:
+  horizon: 5
+  optim_steps: 50
+  num_candidates: 300
+  top_k: 20
+  gradient_steps: 5
+evaluation:
+  episodes: 100

@@ -1,0 +1,6 @@
+# @package _global_
+task:
+  name: poke
+  env_id: DeformNet/Poke-v0
+  metrics: [chamfer_distance, earth_movers_distance, soft_iou]
+  table_scale: {chamfer_distance: 100.0, earth_movers_distance: 100.0}

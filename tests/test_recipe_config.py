@@ -1,0 +1,56 @@
+"""The recipe's config: presets compose for every task, unknown keys and bad choices are errors."""
+import pytest
+from hydra import compose, initialize_config_module
+from hydra.errors import ConfigCompositionException
+from omegaconf.errors import ConfigAttributeError, ConfigKeyError
+
+from deformnet_recipes.deformnet.deformnet_utils import validate_config
+
+TASKS = ["pinch", "poke", "write", "push", "pile", "transport"]
+
+
+def _compose(overrides):
+    with initialize_config_module(config_module="deformnet_recipes.deformnet", version_base="1.3"):
+        return compose(config_name="config", overrides=overrides)
+
+
+@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("preset", ["cpu", "paper"])
+def test_every_task_and_preset_composes_and_validates(task, preset):
+    cfg = _compose([f"task={task}", f"preset={preset}"])
+    validate_config(cfg)
+    assert cfg.task.name == task
+    assert cfg.run_name == f"{task}-{preset}-seed0"
+
+
+def test_paper_preset_has_the_papers_sizes():
+    cfg = _compose(["preset=paper"])
+    assert cfg.collect.random_trajectories == 100
+    assert cfg.planning.optim_steps == 50
+    assert cfg.env.preset == "paper"
+
+
+def test_unknown_override_key_is_an_error():
+    with pytest.raises((ConfigCompositionException, ConfigAttributeError, ConfigKeyError)):
+        _compose(["planing.horizon=3"])
+
+
+def test_added_key_is_rejected_by_validation():
+    cfg = _compose(["+dynamics.lerning_rate=0.1"])
+    with pytest.raises(ValueError, match=r"unknown config key\(s\) \['dynamics.lerning_rate'\]"):
+        validate_config(cfg)
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("planner=sgd", "planner: expected one of"),
+        ("logger.backend=tensorboard", "logger.backend: expected one of"),
+        ("planning.top_k=0", "planning.top_k: expected a positive integer"),
+        ("dynamics.sequence_length=9", "must not exceed env.max_steps"),
+    ],
+)
+def test_bad_values_are_named(override, message):
+    cfg = _compose([override])
+    with pytest.raises(ValueError, match=message):
+        validate_config(cfg)
