@@ -189,12 +189,13 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> torch.Tensor:
     if bool((z.norm(dim=-1) < 1e-9).any()):
         raise ValueError("look_at: eye and target coincide")
     z = z / z.norm(dim=-1, keepdim=True)
-    x = torch.linalg.cross(z, -up)
+    # Right-handed OpenCV frame with y pointing away from ``up``: x = y_cam x z = (-up) x z = z x up.
+    x = torch.linalg.cross(z, up)
     if bool((x.norm(dim=-1) < 1e-9).any()):
         raise ValueError("look_at: viewing direction is parallel to up")
     x = x / x.norm(dim=-1, keepdim=True)
     y = torch.linalg.cross(z, x)
-    T = torch.zeros(*eye.shape[:-1], 4, 4, dtype=eye.dtype)
+    T = torch.zeros(*eye.shape[:-1], 4, 4, dtype=eye.dtype, device=eye.device)
     T[..., :3, 0] = x
     T[..., :3, 1] = y
     T[..., :3, 2] = z
