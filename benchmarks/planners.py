@@ -1,0 +1,318 @@
+"""Closed-loop cost against sample budget for MPC planners on the same analytic model envs.
+
+Planners, all planning on the same TorchRL model env and run in this process:
+
+- ``icem``: :class:`deformnet_rl.planners.ICEMPlanner` with its reference defaults, 3 iterations;
+- ``icem+grad``: the same with the gradient step (5 Adam steps on the best sequence);
+- ``cem``: TorchRL's ``CEMPlanner``, 5 iterations;
+- ``mppi``: TorchRL's ``MPPIPlanner``, 5 iterations, reward-to-go advantage, temperature 1;
+- ``mbrl-icem``: mbrl-lib's ``ICEMOptimizer`` (if ``mbrl`` imports), 3 iterations, its example settings
+  (decay 1.25, colour exponent 2, keep 0.3, alpha 0.1) behind ``TrajectoryOptimizer`` (shifted warm start).
+
+Each planner runs closed loop (plan, execute the first action on the env, repeat) for a fixed number of
+steps from the problem's start state, for every population size in a grid and every seed. The cost is the
+episode's summed negative reward. "Samples" are imagined trajectories per env step, counted by a hook on the
+world model (rows it is called on / horizon), so every planner is measured the same way; gradient-step
+rollouts count as samples too (their backward passes show in the time, not in the count).
+
+Reported: a markdown table, the sample-efficiency ratio against CEM (CEM's budget at its largest population
+divided by the smallest budget at which a planner's mean cost is <= CEM's final mean cost), and the time per
+planner call split into model compute (world-model forward calls), TorchRL rollout machinery (inside
+``env.rollout`` but outside the model) and the planner's own work (the rest). The plot goes to
+``docs/figures/planners_cost_vs_samples.png``.
+
+Usage::
+
+    .venv/bin/python benchmarks/planners.py              # both problems, 5 seeds
+    .venv/bin/python benchmarks/planners.py --quick      # a smaller grid, 2 seeds, for a smoke run
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import statistics
+import sys
+import time
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import step_mdp
+from torchrl.modules import CEMPlanner, MPPIPlanner
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from deformnet_rl.planners import ICEMPlanner  # noqa: E402
+from deformnet_rl.planners.advantage import RewardToGo  # noqa: E402
+from deformnet_rl.planners.control_problems import PendulumSwingUpEnv, PointMassEnv  # noqa: E402
+
+try:
+    import mbrl.planning
+    import omegaconf
+
+    HAVE_MBRL = True
+except Exception:  # noqa: BLE001 - mbrl-lib is an optional peer; its absence is reported, not hidden
+    HAVE_MBRL = False
+
+
+@dataclass
+class Meter:
+    """Counts world-model rows and times model calls and nested ``env.rollout`` calls of one env."""
+
+    horizon: int
+    active: bool = False
+    rows: int = 0
+    model_s: float = 0.0
+    rollout_s: float = 0.0
+    _t0: list = field(default_factory=list)
+
+    def attach(self, env):
+        def pre(module, args):
+            if self.active:
+                self.rows += args[0].batch_size.numel()
+                self._t0.append(time.perf_counter())
+
+        def post(module, args, out):
+            if self.active:
+                self.model_s += time.perf_counter() - self._t0.pop()
+
+        env.world_model.register_forward_pre_hook(pre)
+        env.world_model.register_forward_hook(post)
+        rollout = env.rollout
+
+        def timed_rollout(*a, **k):
+            t = time.perf_counter()
+            try:
+                return rollout(*a, **k)
+            finally:
+                if self.active:
+                    self.rollout_s += time.perf_counter() - t
+
+        env.rollout = timed_rollout
+        return self
+
+
+class _OpenLoop:
+    """Writes ``actions[:, t]`` at rollout step ``t`` (a class: ``env.rollout`` wraps bare functions)."""
+
+    def __init__(self, actions):
+        self.actions = actions
+        self.t = 0
+
+    def __call__(self, td):
+        td.set("action", self.actions[:, self.t])
+        self.t += 1
+        return td
+
+
+class MbrlICEMPolicy:
+    """mbrl-lib's ICEMOptimizer as a closed-loop policy on a TorchRL model env (benchmark peer)."""
+
+    def __init__(self, env, horizon, iterations, population, top_k):
+        cfg = omegaconf.OmegaConf.create(
+            {
+                "_target_": "mbrl.planning.ICEMOptimizer",
+                "num_iterations": iterations,
+                "elite_ratio": top_k / population,
+                "population_size": population,
+                "population_decay_factor": 1.25,
+                "colored_noise_exponent": 2.0,
+                "keep_elite_frac": 0.3,
+                "alpha": 0.1,
+                "lower_bound": "???",
+                "upper_bound": "???",
+                "return_mean_elites": False,
+                "device": "cpu",
+            }
+        )
+        spec = env.action_spec
+        self.env = env
+        self.horizon = horizon
+        self.optimizer = mbrl.planning.TrajectoryOptimizer(
+            cfg, spec.space.low.numpy(), spec.space.high.numpy(), planning_horizon=horizon
+        )
+
+    def __call__(self, td):
+        root = td.select("observation")
+
+        def returns(actions):  # (n, H, A) -> (n,)
+            n = actions.shape[0]
+            batch = root.unsqueeze(0).expand(n).clone()
+            out = self.env.rollout(self.horizon, _OpenLoop(actions), auto_reset=False, tensordict=batch,
+                                   break_when_any_done=False)
+            return out["next", "reward"].sum((1, 2))
+
+        with torch.no_grad():
+            plan = self.optimizer.optimize(returns)
+        td.set("action", torch.as_tensor(plan[0], dtype=torch.float32))
+        return td
+
+
+def make_planner(name, env, horizon, population, seed):
+    top_k = max(2, math.ceil(0.1 * population))
+    if name == "icem":
+        return ICEMPlanner(env, horizon, 3, population, top_k, seed=seed)
+    if name == "icem+grad":
+        return ICEMPlanner(env, horizon, 3, population, top_k, seed=seed, grad_steps=5)
+    if name == "cem":
+        return CEMPlanner(env, horizon, 5, population, top_k)
+    if name == "mppi":
+        return MPPIPlanner(env, RewardToGo(), 1.0, horizon, 5, population, top_k)
+    if name == "mbrl-icem":
+        return MbrlICEMPolicy(env, horizon, 3, population, top_k)
+    raise ValueError(name)
+
+
+def closed_loop(env, policy, meter, steps):
+    """Run ``policy`` for ``steps`` env steps; returns (cost, per-call seconds)."""
+    td = env.reset()
+    cost, call_s = 0.0, 0.0
+    for _ in range(steps):
+        meter.active = True
+        t = time.perf_counter()
+        td = policy(td)
+        call_s += time.perf_counter() - t
+        meter.active = False
+        with torch.no_grad():
+            td = env.step(td)
+        cost -= float(td["next", "reward"].detach())
+        td = step_mdp(td, keep_other=False).select("observation")
+        td = TensorDict(observation=td["observation"].detach(), batch_size=[])
+    return cost, call_s / steps
+
+
+PROBLEMS = {
+    # name: (factory, horizon, episode steps)
+    "pendulum": (PendulumSwingUpEnv, 20, 50),
+    "point_mass": (PointMassEnv, 10, 30),
+}
+
+
+def run(problems, planners, grid, seeds, out_png):
+    results = {}  # (problem, planner, population) -> dict
+    for prob in problems:
+        factory, horizon, steps = PROBLEMS[prob]
+        for name in planners:
+            pops = grid[name]
+            for pop in pops:
+                costs, calls, samples, model, roll = [], [], [], [], []
+                for seed in range(seeds):
+                    env = factory()
+                    meter = Meter(horizon).attach(env)
+                    torch.manual_seed(seed)
+                    policy = make_planner(name, env, horizon, pop, seed)
+                    cost, call_s = closed_loop(env, policy, meter, steps)
+                    costs.append(cost)
+                    calls.append(call_s)
+                    samples.append(meter.rows / horizon / steps)
+                    model.append(meter.model_s / steps)
+                    roll.append(meter.rollout_s / steps)
+                r = {
+                    "cost": statistics.mean(costs),
+                    "cost_std": statistics.stdev(costs) if len(costs) > 1 else 0.0,
+                    "samples": statistics.mean(samples),
+                    "call_ms": 1e3 * statistics.mean(calls),
+                    "model_ms": 1e3 * statistics.mean(model),
+                    "rollout_ms": 1e3 * statistics.mean(roll),
+                }
+                results[(prob, name, pop)] = r
+                print(
+                    f"{prob:10s} {name:10s} N={pop:4d} samples/step={r['samples']:7.1f} "
+                    f"cost={r['cost']:9.3f}±{r['cost_std']:.3f} call={r['call_ms']:.1f}ms",
+                    flush=True,
+                )
+    return results
+
+
+def report(results, problems, planners, grid, seeds, out_png):
+    print(f"\n## Closed-loop cost vs samples ({seeds} seeds; mean ± std)\n")
+    print("| problem | planner | N | samples/step | cost | ms/call | model ms | rollout machinery ms | planner own ms |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for prob in problems:
+        for name in planners:
+            for pop in grid[name]:
+                r = results[(prob, name, pop)]
+                print(
+                    f"| {prob} | {name} | {pop} | {r['samples']:.1f} | {r['cost']:.3f} ± {r['cost_std']:.3f} | "
+                    f"{r['call_ms']:.1f} | {r['model_ms']:.1f} | {r['rollout_ms'] - r['model_ms']:.1f} | "
+                    f"{r['call_ms'] - r['rollout_ms']:.1f} |"
+                )
+    print("\n## Samples to reach CEM's final cost (ratio = CEM's budget / planner's budget)\n")
+    print("| problem | CEM final cost (samples/step) | planner | samples/step to reach it | ratio |")
+    print("|---|---|---|---|---|")
+    for prob in problems:
+        cem_pop = max(grid["cem"])
+        cem = results[(prob, "cem", cem_pop)]
+        for name in planners:
+            if name == "cem":
+                continue
+            reach = [results[(prob, name, p)]["samples"] for p in grid[name]
+                     if results[(prob, name, p)]["cost"] <= cem["cost"]]
+            if reach:
+                s = min(reach)
+                ratio = f"{cem['samples'] / s:.1f}x"
+                got = f"{s:.1f}"
+            else:
+                ratio, got = "not reached", "-"
+            print(f"| {prob} | {cem['cost']:.3f} ({cem['samples']:.0f}) | {name} | {got} | {ratio} |")
+    print("\n## Planner's own time per call (call time minus model compute), at the largest common N\n")
+    print("| problem | planner | N | ms/call | model ms | call - model ms | call - env.rollout ms |")
+    print("|---|---|---|---|---|---|---|")
+    common = max(set.intersection(*(set(grid[n]) for n in planners)))
+    for prob in problems:
+        for name in planners:
+            r = results[(prob, name, common)]
+            print(f"| {prob} | {name} | {common} | {r['call_ms']:.1f} | {r['model_ms']:.1f} | "
+                  f"{r['call_ms'] - r['model_ms']:.1f} | {r['call_ms'] - r['rollout_ms']:.1f} |")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(problems), figsize=(6 * len(problems), 4.5), squeeze=False)
+    for ax, prob in zip(axes[0], problems, strict=True):
+        for name in planners:
+            xs = [results[(prob, name, p)]["samples"] for p in grid[name]]
+            ys = [results[(prob, name, p)]["cost"] for p in grid[name]]
+            es = [results[(prob, name, p)]["cost_std"] / math.sqrt(seeds) for p in grid[name]]
+            ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=name)
+        ax.set_xscale("log")
+        ax.set_xlabel("imagined trajectories per env step")
+        ax.set_ylabel("closed-loop episode cost (lower is better)")
+        h, t = PROBLEMS[prob][1], PROBLEMS[prob][2]
+        ax.set_title(f"{prob} (H={h}, {t} steps, {seeds} seeds, ± s.e.m.)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(out_png), exist_ok=True)
+    fig.savefig(out_png, dpi=120)
+    print(f"\nplot: {out_png}")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=list(PROBLEMS))
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--quick", action="store_true", help="small grid and 2 seeds (smoke run)")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "docs", "figures",
+                                                        "planners_cost_vs_samples.png"))
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    planners = ["icem", "icem+grad", "cem", "mppi"] + (["mbrl-icem"] if HAVE_MBRL else [])
+    if not HAVE_MBRL:
+        print("mbrl-lib not importable: its ICEMOptimizer is left out (pip install --no-deps mbrl==0.2.0 termcolor)")
+    small = [8, 16, 32, 64, 128]
+    large = [16, 64, 256]
+    if args.quick:
+        small, large, args.seeds = [8, 32], [16, 64], 2
+    grid = {n: (large if n in ("cem", "mppi") else small) for n in planners}
+    t = time.perf_counter()
+    results = run(args.problems, planners, grid, args.seeds, args.out)
+    report(results, args.problems, planners, grid, args.seeds, os.path.normpath(args.out))
+    print(f"total wall time {time.perf_counter() - t:.0f} s (torch threads: {args.threads})")
+
+
+if __name__ == "__main__":
+    main()
