@@ -256,11 +256,48 @@ def _ray_box(o: torch.Tensor, d: torch.Tensor, s: Box) -> tuple[torch.Tensor, to
     return t, n
 
 
-def _intersect(shapes, o, d) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Nearest hit over all shapes: ``(t (...,), normals (..., 3), colors (..., 3))``; t = inf on a miss."""
+def _ray_spheres(o: torch.Tensor, d: torch.Tensor, spheres: list, chunk: int = 64):
+    """Nearest hit over many spheres at once: ``(t (...,), normals (..., 3), colors (..., 3))``.
+
+    Same maths as :func:`_ray_sphere`, vectorised over ``chunk`` spheres at a time: a scene of a few
+    hundred particle spheres then costs a few tensor ops instead of one Python iteration per sphere.
+    """
     best_t = torch.full(o.shape[:-1], math.inf, dtype=o.dtype, device=o.device)
     best_n = torch.zeros_like(o)
     best_c = torch.zeros_like(o)
+    a = (d * d).sum(-1)[..., None]
+    for start in range(0, len(spheres), chunk):
+        group = spheres[start:start + chunk]
+        c = o.new_tensor([s.center for s in group])  # (S, 3)
+        r = o.new_tensor([s.radius for s in group])  # (S,)
+        oc = o[..., None, :] - c  # (..., S, 3)
+        b = (d[..., None, :] * oc).sum(-1)
+        cc = (oc * oc).sum(-1) - r**2
+        disc = b * b - a * cc
+        sq = torch.sqrt(disc.clamp_min(0.0))
+        t_near, t_far = (-b - sq) / a, (-b + sq) / a
+        t = torch.where(t_near > _MIN_HIT, t_near, t_far)
+        t = torch.where((disc >= 0) & (t > _MIN_HIT), t, torch.full_like(t, math.inf))
+        t_min, idx = t.min(-1)
+        closer = t_min < best_t
+        p = o + t_min.clamp(max=1e30)[..., None] * d
+        n = (p - c[idx]) / r[idx][..., None]
+        best_t = torch.where(closer, t_min, best_t)
+        best_n = torch.where(closer[..., None], n, best_n)
+        best_c = torch.where(closer[..., None], o.new_tensor([s.color for s in group])[idx], best_c)
+    return best_t, best_n, best_c
+
+
+def _intersect(shapes, o, d) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Nearest hit over all shapes: ``(t (...,), normals (..., 3), colors (..., 3))``; t = inf on a miss."""
+    spheres = [s for s in shapes if isinstance(s, Sphere)]
+    if len(spheres) > 1:
+        best_t, best_n, best_c = _ray_spheres(o, d, spheres)
+        shapes = [s for s in shapes if not isinstance(s, Sphere)]
+    else:
+        best_t = torch.full(o.shape[:-1], math.inf, dtype=o.dtype, device=o.device)
+        best_n = torch.zeros_like(o)
+        best_c = torch.zeros_like(o)
     for s in shapes:
         t, n = _ray_sphere(o, d, s) if isinstance(s, Sphere) else _ray_box(o, d, s)
         closer = t < best_t

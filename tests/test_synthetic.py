@@ -159,3 +159,26 @@ def test_sample_surface_skips_parts_buried_in_another_shape():
     # A sphere entirely inside a box contributes no sample.
     inner = sample_surface([Sphere((0, 0, 0), 0.05), Box((0, 0, 0), (0.2, 0.2, 0.2))], 500)
     torch.testing.assert_close(inner.abs().amax(-1), torch.full((500,), 0.2))
+
+
+def test_many_spheres_render_identically_to_one_sphere_at_a_time():
+    from deformnet_rl import synthetic
+
+    g = torch.Generator().manual_seed(3)
+    centers = (torch.rand(150, 3, generator=g) - 0.5) * 0.1
+    spheres = [synthetic.Sphere(tuple(c.tolist()), 0.006, (0.2 + 0.5 * i / 150, 0.4, 0.6)) for i, c in enumerate(centers)]
+    box = synthetic.Box((0.0, 0.0, -0.06), (0.1, 0.1, 0.005), (0.5, 0.5, 0.5))
+    K, T = synthetic.ring_cameras(num_views=2, radius=0.2, height=0.15, image_width=24, image_height=24)
+    o, d = synthetic.camera_rays(K.double(), T.double(), 24, 24, normalize=False)
+    fast = synthetic._intersect([*spheres, box], o, d)
+    slow_t = torch.full(o.shape[:-1], float("inf"), dtype=o.dtype)
+    slow_n = torch.zeros_like(o)
+    for s in [*spheres, box]:
+        t, n = synthetic._ray_sphere(o, d, s) if isinstance(s, synthetic.Sphere) else synthetic._ray_box(o, d, s)
+        closer = t < slow_t
+        slow_t = torch.where(closer, t, slow_t)
+        slow_n = torch.where(closer[..., None], n, slow_n)
+    hit = torch.isfinite(slow_t)
+    assert int(hit.sum()) > 100
+    torch.testing.assert_close(fast[0], slow_t)
+    torch.testing.assert_close(fast[1][hit], slow_n[hit])

@@ -1,1 +1,46 @@
-"""DeformNet task suite (gymnasium envs on simulator backends)."""
+"""DeformNet task suite: goal-conditioned deformable manipulation as gymnasium envs on simulator backends.
+
+Importing the package registers ``DeformNet/Pinch-v0``, ``DeformNet/Poke-v0`` and ``DeformNet/Write-v0``
+(Genesis MPM, ``gs.cpu`` by default). Keyword arguments of ``gymnasium.make`` go to
+:class:`deformnet_envs.env.DeformableEnv` (``preset``, ``num_views``, ``resolution``,
+``randomize_lighting``, ``goal_split``, ``max_steps``, ``device``).
+
+Examples:
+    >>> import gymnasium as gym
+    >>> import deformnet_envs
+    >>> "DeformNet/Pinch-v0" in gym.registry
+    True
+"""
+from __future__ import annotations
+
+import gymnasium as gym
+
+__all__ = ["TASKS", "make_pinch", "make_poke", "make_write"]
+
+
+def _factory(task_path: str):
+    def make(**kwargs):
+        import importlib
+
+        from deformnet_envs.env import DeformableEnv
+
+        module, cls = task_path.rsplit(":", 1)
+        return DeformableEnv(getattr(importlib.import_module(module), cls), **kwargs)
+
+    return make
+
+
+make_pinch = _factory("deformnet_envs.tasks.pinch:PinchTask")
+make_poke = _factory("deformnet_envs.tasks.poke:PokeTask")
+make_write = _factory("deformnet_envs.tasks.write:WriteTask")
+
+TASKS = {"Pinch": make_pinch, "Poke": make_poke, "Write": make_write}
+
+for _name, _make in TASKS.items():
+    if f"DeformNet/{_name}-v0" not in gym.registry:
+        # Truncation is the env's own (task max_steps); no TimeLimit wrapper on top.
+        gym.register(id=f"DeformNet/{_name}-v0", entry_point=_make)
+
+# An analytic, simulator-free task with the same contract, for tests and quick pipeline checks.
+if "DeformNet/SyntheticPoke-v0" not in gym.registry:
+    gym.register(id="DeformNet/SyntheticPoke-v0", entry_point="deformnet_envs.synthetic_poke:SyntheticPokeEnv")

@@ -1,0 +1,207 @@
+"""``DeformNet/SyntheticPoke-v0``: an analytic, simulator-free poke task with the suite's observation contract.
+
+A slab of clay is a block of particles; a poke at ``(x, y)`` pushes the particles under a round stick
+tip down and outward, plastically (a kinematic rule, no physics engine). Views are rendered by exact ray
+casting of one sphere per particle (:mod:`deformnet_rl.synthetic`), so a step costs milliseconds.
+
+It exists so that the whole DeformNet pipeline (fusion, representation, dynamics, planning, the recipe,
+checkpoint and resume) can be exercised in seconds, in tests and on machines without a simulator. It is
+**not** one of the paper's tasks: use ``DeformNet/Poke-v0`` (Genesis MPM) for results.
+
+Observation, action, reward, goals, splits and ``info`` follow :class:`deformnet_envs.env.DeformableEnv`:
+``rgb (V, H, W, 3) uint8``, ``depth (V, H, W, 1)`` metres, ``intrinsics (V, 3, 3)``, ``extrinsics (V, 4, 4)``
+camera-to-world (OpenCV), ``particles (P, 3)`` and the goal twins; action ``(x, y)`` in ``[-1, 1]^2`` mapped
+to ``0.03 * a`` metres; reward ``-CD`` (metres).
+"""
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from deformnet_rl.metrics import chamfer_distance, d2cd, earth_movers_distance, soft_iou
+from deformnet_rl.synthetic import Light, Sphere, render_rgbd, ring_cameras
+
+__all__ = ["SyntheticPokeEnv"]
+
+_SPACING = 0.008  # particle spacing, metres
+_BLOCK = (8, 8, 3)  # particles per axis: a 6.4 x 6.4 x 2.4 cm slab
+_TIP_RADIUS = 0.012  # stick tip radius, metres
+_DENT = 0.008  # how far a poke pushes the particles under the tip down, metres
+_REACH = 0.03  # action 1.0 = 3 cm from the slab centre
+_COLOR = (0.8, 0.45, 0.3)
+_BOUNDS = ((-0.06, -0.06, -0.01), (0.06, 0.06, 0.05))
+_GOALS = {
+    "center": [[0.0, 0.0]],
+    "left": [[-0.6, 0.0]],
+    "pair": [[-0.5, 0.0], [0.5, 0.0]],
+    "corner": [[0.6, 0.6]],
+    "line": [[-0.5, -0.5], [0.5, 0.5]],
+    "front": [[0.0, -0.6]],
+}
+_TEST_GOALS = ("line", "front")
+
+
+class SyntheticPokeEnv(gym.Env):
+    """Analytic poke on a particle slab (see the module docstring).
+
+    Args:
+        num_views: cameras on a ring around the slab.
+        resolution: square image side, pixels.
+        randomize_lighting: draw the light direction, color and intensity at every reset.
+        goal_split: ``"train"``, ``"test"`` or ``"all"``.
+        max_steps: pokes before truncation.
+        success_threshold: success when CD < this (metres).
+        preset, device: accepted for interface parity with the simulated tasks; ``device`` must be cpu.
+
+    Examples:
+        >>> import gymnasium as gym, deformnet_envs
+        >>> env = gym.make("DeformNet/SyntheticPoke-v0", num_views=2, resolution=24)
+        >>> obs, info = env.reset(seed=0)
+        >>> obs["rgb"].shape, obs["particles"].shape
+        ((2, 24, 24, 3), (192, 3))
+        >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        >>> reward < 0
+        True
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(self, num_views: int = 2, resolution: int = 32, randomize_lighting: bool = False,
+                 goal_split: str = "train", max_steps: int = 3, success_threshold: float = 0.002,
+                 preset: str = "cpu", device: str = "cpu", render_mode: str | None = None):
+        if device != "cpu":
+            raise ValueError(f"device: the synthetic task runs on the cpu only, got {device!r}")
+        if num_views < 1 or resolution < 4 or max_steps < 1:
+            raise ValueError(f"expected num_views >= 1, resolution >= 4, max_steps >= 1; got {num_views}, "
+                             f"{resolution}, {max_steps}")
+        splits = {"all": tuple(_GOALS), "test": _TEST_GOALS,
+                  "train": tuple(g for g in _GOALS if g not in _TEST_GOALS)}
+        if goal_split not in splits:
+            raise ValueError(f"goal_split: expected 'train', 'test' or 'all', got {goal_split!r}")
+        self._goal_names = splits[goal_split]
+        self.randomize_lighting = bool(randomize_lighting)
+        self.max_steps = int(max_steps)
+        self.success_threshold = float(success_threshold)
+        self.render_mode = render_mode
+        self.resolution = int(resolution)
+        K, T = ring_cameras(num_views, radius=0.11, height=0.09, target=(0.0, 0.0, 0.0),
+                            image_width=resolution, image_height=resolution, fov_y=0.7)
+        self._K, self._T = K.float(), T.float()
+        nx, ny, nz = _BLOCK
+        grid = np.stack(np.meshgrid(*[np.arange(n) for n in (nx, ny, nz)], indexing="ij"), -1).reshape(-1, 3)
+        self._initial = ((grid - (np.array([nx, ny, 0]) - 1) / 2) * _SPACING + [0, 0, _SPACING / 2]).astype(np.float32)
+        self._default_light = Light()
+        self.goals = {name: self._make_goal(script) for name, script in _GOALS.items()}
+        P, V, R = len(self._initial), num_views, resolution
+        box = lambda lo, hi, shape, dtype=np.float32: spaces.Box(lo, hi, shape, dtype)  # noqa: E731
+        self.action_space = box(-1.0, 1.0, (2,))
+        self.observation_space = spaces.Dict({
+            "rgb": box(0, 255, (V, R, R, 3), np.uint8), "depth": box(0.0, np.inf, (V, R, R, 1)),
+            "intrinsics": box(-np.inf, np.inf, (V, 3, 3)), "extrinsics": box(-np.inf, np.inf, (V, 4, 4)),
+            "particles": box(-np.inf, np.inf, (P, 3)),
+            "goal_rgb": box(0, 255, (V, R, R, 3), np.uint8), "goal_depth": box(0.0, np.inf, (V, R, R, 1)),
+            "goal_particles": box(-np.inf, np.inf, (P, 3)),
+        })
+        self._particles = self._initial.copy()
+        self._light = self._default_light
+        self._goal = None
+        self._steps = 0
+
+    # -- the "physics" ------------------------------------------------------------------------------------
+    @staticmethod
+    def _poke(particles: np.ndarray, action: np.ndarray) -> np.ndarray:
+        # Particles under the tip sink by the dent depth (less towards the rim) and are pushed outward.
+        p = particles.copy()
+        centre = np.asarray(action, dtype=np.float64) * _REACH
+        rel = p[:, :2] - centre
+        r = np.linalg.norm(rel, axis=1)
+        falloff = np.clip(1.0 - r / _TIP_RADIUS, 0.0, 1.0)
+        p[:, 2] = np.maximum(p[:, 2] - _DENT * falloff, _SPACING / 2)
+        outward = rel / np.maximum(r, 1e-9)[:, None]
+        ring = np.exp(-((r - _TIP_RADIUS) / (0.5 * _TIP_RADIUS)) ** 2)
+        p[:, :2] += (0.3 * _DENT * ring)[:, None] * outward
+        return p.astype(np.float32)
+
+    def _make_goal(self, script):
+        particles = self._initial.copy()
+        for action in script:
+            particles = self._poke(particles, np.asarray(action))
+        rgb, depth = self._render(particles, self._default_light)
+        return {"particles": particles, "rgb": rgb, "depth": depth}
+
+    def _render(self, particles: np.ndarray, light: Light):
+        shapes = [Sphere(tuple(map(float, c)), 0.6 * _SPACING, _COLOR) for c in particles]
+        out = render_rgbd(shapes, self._K, self._T, self.resolution, self.resolution, light=light,
+                          background=(0.35, 0.38, 0.4))
+        return out["rgb"].numpy(), out["depth"].numpy().astype(np.float32)
+
+    # -- gym API ------------------------------------------------------------------------------------------
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        name = options.pop("goal", None)
+        if options:
+            raise ValueError(f"options: unknown key(s) {sorted(options)}; expected only 'goal'")
+        if name is None:
+            name = self._goal_names[int(self.np_random.integers(len(self._goal_names)))]
+        elif name not in self.goals:
+            raise ValueError(f"options['goal']: expected one of {sorted(self.goals)}, got {name!r}")
+        self._goal_name, self._goal = name, self.goals[name]
+        self._particles = self._initial.copy()
+        self._steps = 0
+        if self.randomize_lighting:
+            rng = self.np_random
+            theta, phi = rng.uniform(0, 2 * math.pi), rng.uniform(0.3, 1.2)
+            self._light = Light(direction=(math.cos(theta) * math.cos(phi), math.sin(theta) * math.cos(phi),
+                                           math.sin(phi)),
+                                color=tuple(rng.uniform(0.7, 1.0, 3)), intensity=float(rng.uniform(0.6, 1.2)))
+        else:
+            self._light = self._default_light
+        obs = self._observe()
+        info = self._metrics()
+        info.update(goal=name, unstable=False)
+        return obs, info
+
+    def step(self, action):
+        if self._goal is None:
+            raise RuntimeError("step() called before reset()")
+        a = np.asarray(action.detach().cpu() if isinstance(action, torch.Tensor) else action, dtype=np.float64)
+        if a.shape != (2,):
+            raise ValueError(f"action: expected shape (2,) (x, y), got {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"action: non-finite entries (NaN/inf) in {a.tolist()}")
+        if (np.abs(a) > 1.0 + 1e-6).any():
+            raise ValueError(f"action: entries outside the normalised range [-1, 1]: {a.tolist()}")
+        self._particles = self._poke(self._particles, np.clip(a, -1, 1))
+        self._steps += 1
+        obs = self._observe()
+        info = self._metrics()
+        info.update(goal=self._goal_name, unstable=False)
+        terminated = bool(info["success"])
+        truncated = self._steps >= self.max_steps
+        return obs, -float(info["chamfer_distance"]), terminated, truncated, info
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        return np.concatenate(list(self._render(self._particles, self._light)[0]), axis=1)
+
+    def _observe(self):
+        rgb, depth = self._render(self._particles, self._light)
+        g = self._goal
+        return {"rgb": rgb, "depth": depth, "intrinsics": self._K.numpy().copy(),
+                "extrinsics": self._T.numpy().copy(), "particles": self._particles.copy(),
+                "goal_rgb": g["rgb"].copy(), "goal_depth": g["depth"].copy(),
+                "goal_particles": g["particles"].copy()}
+
+    def _metrics(self):
+        x, y = torch.from_numpy(self._particles), torch.from_numpy(self._goal["particles"])
+        m = {"chamfer_distance": float(chamfer_distance(x, y)), "earth_movers_distance": float(earth_movers_distance(x, y)),
+             "soft_iou": float(soft_iou(x, y, _BOUNDS, 16)), "d2cd": float(d2cd(x, y))}
+        m["cost"] = m["chamfer_distance"]
+        m["success"] = m["chamfer_distance"] < self.success_threshold
+        return m

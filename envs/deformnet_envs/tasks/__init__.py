@@ -1,0 +1,1 @@
+"""Deformable tasks: scene, normalised primitive action space, scripted goals and cost."""

@@ -1,0 +1,147 @@
+"""What a deformable task is: a scene, a normalised action space, a primitive, goals and a cost."""
+from __future__ import annotations
+
+import abc
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from deformnet_envs.backends.base import SceneSpec, SimBackend
+
+__all__ = ["DeformableTask", "Preset", "PRESETS", "ToolMotion"]
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Size preset shared by the tasks.
+
+    Attributes:
+        num_views: cameras on the ring (the paper: 8).
+        resolution: square image side, pixels (the paper: 256 for point clouds).
+        particle_size: particle spacing, metres (sets the particle count).
+        cell_size: MPM grid cell, metres (tools are >= 4 cells thick).
+        substep_dt: simulation substep, seconds (stable at 5e-4 s for E = 5e4 Pa on 5 mm cells).
+    """
+
+    num_views: int
+    resolution: int
+    particle_size: float
+    cell_size: float = 0.005
+    substep_dt: float = 5.0e-4
+
+
+PRESETS: dict[str, Preset] = {
+    # This machine (2 CPU cores): 4 views of 64x64, a few thousand particles.
+    "cpu": Preset(num_views=4, resolution=64, particle_size=0.0035),
+    # The paper's observation sizes (Sec. IV-B: 8 views, 256x256 RGB-D) with finer particles; for a GPU.
+    "paper": Preset(num_views=8, resolution=256, particle_size=0.0025),
+}
+
+
+@dataclass(frozen=True)
+class ToolMotion:
+    """Speeds of a primitive's tool motions (m/s). Slow enough for the tool to move a tenth of a cell per
+    substep at the default 5 mm / 5e-4 s, which keeps the MPM coupling stable."""
+
+    approach: float = 0.5
+    work: float = 0.5
+    release: float = 0.5
+
+
+class DeformableTask(abc.ABC):
+    """A task: scene + primitive + goals + cost, independent of the simulator backend.
+
+    Subclasses set the class attributes and implement :meth:`scene_spec`, :meth:`to_physical`,
+    :meth:`execute` and :meth:`goal_scripts`.
+
+    Attributes:
+        name: task name (``"pinch"``).
+        action_names: names of the normalised action's entries, in order.
+        metric: ``"chamfer_distance"`` (cost = CD, metres) or ``"soft_iou"`` (cost = 1 - SIoU).
+        success_threshold: success when CD < threshold (metres), or, for SIoU, when
+            ``SIoU(particles, goal) >= threshold * SIoU(goal, goal)`` (a set's SIoU with itself is < 1).
+        max_steps: primitives per episode before truncation.
+        test_goals: names of the goals held out of training (the rest are training goals).
+    """
+
+    name: str
+    action_names: tuple[str, ...]
+    metric: str
+    success_threshold: float
+    max_steps: int
+    test_goals: tuple[str, ...]
+    camera_elevation_deg: float = 40.0  # ring elevation; top-down-ish for surface tasks shows the marks
+    camera_radius: float = 0.32
+    version: int = 1  # bump when the scene or a script changes meaning; part of the goal cache key
+
+    def __init__(self, preset: Preset, motion: ToolMotion | None = None):
+        self.preset = preset
+        self.motion = motion or ToolMotion()
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.action_names)
+
+    @abc.abstractmethod
+    def scene_spec(self, cameras) -> SceneSpec:
+        """The scene, with the given camera specs."""
+
+    @abc.abstractmethod
+    def to_physical(self, action: np.ndarray) -> dict[str, float]:
+        """Map a normalised action in ``[-1, 1]^d`` to named metres/radians."""
+
+    @abc.abstractmethod
+    def execute(self, sim: SimBackend, action: np.ndarray) -> int:
+        """Run one primitive for a normalised action; tools end parked. Returns substeps simulated."""
+
+    @abc.abstractmethod
+    def goal_scripts(self) -> dict[str, list[list[float]]]:
+        """``{goal name: [normalised action, ...]}`` scripted from the initial state."""
+
+    def soft_iou_grid(self, spec: SceneSpec) -> tuple[tuple[tuple[float, ...], tuple[float, ...]], int]:
+        """``((lo, hi), resolution)`` of the SIoU occupancy grid (default: the whole domain, 32 cells)."""
+        return (tuple(spec.domain_lower), tuple(spec.domain_upper)), 32
+
+    def config(self) -> dict:
+        """Everything that changes the goals, for the cache key."""
+        return {
+            "name": self.name,
+            "version": self.version,
+            "preset": asdict(self.preset),
+            "motion": asdict(self.motion),
+            "scripts": self.goal_scripts(),
+        }
+
+    @property
+    def goal_names(self) -> tuple[str, ...]:
+        return tuple(self.goal_scripts())
+
+    def split(self, which: str) -> tuple[str, ...]:
+        """Goal names of split ``"train"``, ``"test"`` or ``"all"``."""
+        names = self.goal_names
+        if which == "all":
+            return names
+        if which == "test":
+            return tuple(n for n in names if n in self.test_goals)
+        if which == "train":
+            return tuple(n for n in names if n not in self.test_goals)
+        raise ValueError(f"goal_split: expected 'train', 'test' or 'all', got {which!r}")
+
+
+def frame_xy(yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """Unit x and y axes ``(3,)`` of a frame turned by ``yaw`` about world z."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([c, s, 0.0]), np.array([-s, c, 0.0])
+
+
+def top_under_footprint(
+    particles: np.ndarray, center_xy, half_extent: tuple[float, float], yaw: float = 0.0, margin: float = 0.0
+) -> float:
+    """Highest particle z inside a yawed rectangle footprint (0 when none), metres."""
+    ex, ey = frame_xy(yaw)
+    rel = particles[:, :2] - np.asarray(center_xy, dtype=np.float64)[None]
+    lx = rel @ ex[:2]
+    ly = rel @ ey[:2]
+    inside = (np.abs(lx) <= half_extent[0] + margin) & (np.abs(ly) <= half_extent[1] + margin)
+    return float(particles[inside, 2].max()) if inside.any() else 0.0
