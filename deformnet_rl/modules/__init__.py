@@ -1,1 +1,26 @@
-"""DeformNet TensorDict modules."""
+"""DeformNet modules: PointNet encoder, conditional NeRF and its renderer, RSSM parts."""
+from deformnet_rl.modules.nerf import ConditionalNeRF, ConditionalNeRFConfig, PositionalEncoding
+from deformnet_rl.modules.pointnet import PointNetEncoder, PointNetEncoderConfig
+from deformnet_rl.modules.rendering import NeRFRenderer, RenderingConfig, render_image, render_rays
+from deformnet_rl.modules.rssm import (
+    CategoricalRSSMPrior,
+    EmbeddingPredictor,
+    GoalConditionedRewardPredictor,
+    RSSMPosteriorV3,
+)
+
+__all__ = [
+    "CategoricalRSSMPrior",
+    "ConditionalNeRF",
+    "ConditionalNeRFConfig",
+    "EmbeddingPredictor",
+    "GoalConditionedRewardPredictor",
+    "NeRFRenderer",
+    "PointNetEncoder",
+    "PointNetEncoderConfig",
+    "PositionalEncoding",
+    "RSSMPosteriorV3",
+    "RenderingConfig",
+    "render_image",
+    "render_rays",
+]

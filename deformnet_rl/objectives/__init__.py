@@ -1,1 +1,5 @@
 """DeformNet TorchRL loss modules."""
+from deformnet_rl.objectives.dynamics_loss import DeformNetDynamicsLoss
+from deformnet_rl.objectives.nerf_loss import NeRFLoss
+
+__all__ = ["DeformNetDynamicsLoss", "NeRFLoss"]

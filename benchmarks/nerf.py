@@ -1,0 +1,241 @@
+"""Cost of one NeRFLoss training step (forward + backward) on this machine.
+
+Setup: the default (paper-sized) PointNet encoder and ConditionalNeRF (4 x 256 density MLP, 256-d feature F,
+gamma(x) with 10 octaves, gamma(d) with 4), one observation with 8 views of 128 x 128 images and a cloud of
+2,048 points, 1,024 rays x 64 stratified samples, float32 on the CPU.
+
+Printed per variant: ms per step (median over repeats), matmul FLOPs per step (counted by
+``torch.utils.flop_counter.FlopCounterMode``, forward + backward; elementwise work is not counted),
+achieved GFLOP/s, the fraction of this machine's dense float32 matmul throughput (a 2048^3 sgemm timed in
+the same run), and the peak memory of a step (RSS high-water increase over one step, measured in a fresh
+subprocess so the variants do not share a high-water mark).
+
+Variants:
+
+* ``concat``: the textbook formulation, the baseline: per-sample concatenation of ``[gamma(x), e_d]`` and
+  ``[F, e_a, gamma(d)]`` (latents and direction encodings repeated for every sample), separate sin and cos;
+* ``factorised``: the library's :class:`~deformnet_rl.modules.ConditionalNeRF`: the latent and direction
+  terms of the first layers run once per observation / ray and are broadcast (same function);
+* ``compiled``: ``factorised`` with the field under ``torch.compile`` (inductor, CPU), with ``--compile``;
+* ``bf16``: ``factorised`` under CPU autocast to bfloat16, with ``--bf16``; its fraction is against a
+  bfloat16 sgemm of the same size (reported separately, it is another peak).
+
+Usage::
+
+    .venv/bin/python benchmarks/nerf.py            # concat vs factorised
+    .venv/bin/python benchmarks/nerf.py --compile --bf16 --repeats 10
+
+The machine may be shared: medians over repeats damp the noise, and only ratios measured in the same run
+mean anything.
+
+Measured here (2 cores, AMX-capable Xeon, torch 2.13 CPU; shared machine): about 4 s per step and 0.25 to
+0.32 of the fp32 sgemm throughput for both fp32 formulations; the factorisation removes 8 % of the FLOPs
+(134.6 -> 123.9 GFLOP) but not time (0.93x to 1.0x); ``torch.compile`` of the field compiled in 45 s and
+gave 0.97x; bfloat16 autocast ran 1.42x faster than fp32. A bare fp32 MLP of the density net's shape
+reaches 0.48 of sgemm here, so about half of the step is spent outside the field's matmuls.
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
+
+from deformnet_rl.cameras import intrinsics_from_fov, look_at
+from deformnet_rl.modules import ConditionalNeRF, NeRFRenderer, PointNetEncoder
+from deformnet_rl.objectives import NeRFLoss
+
+NUM_RAYS, NUM_SAMPLES, VIEWS, IMAGE, POINTS = 1024, 64, 8, 128, 2048
+
+
+class ConcatField(nn.Module):
+    """The per-sample concatenation formulation of the same field, sharing the library field's weights."""
+
+    def __init__(self, field: ConditionalNeRF):
+        super().__init__()
+        self.field = field
+        f = field
+        self.density_in = nn.Linear(f.density_in_position.in_features + f.deformation_dim, f.config.hidden_dim)
+        self.color_in = nn.Linear(
+            f.color_in_feature.in_features + f.appearance_dim
+            + (f.color_in_direction.in_features if f.color_in_direction is not None else 0),
+            f.config.color_hidden_dim,
+        )
+        with torch.no_grad():
+            self.density_in.weight.copy_(torch.cat([f.density_in_position.weight, f.density_in_latent.weight], 1))
+            self.density_in.bias.copy_(f.density_in_position.bias)
+            parts = [f.color_in_feature.weight, f.color_in_latent.weight]
+            if f.color_in_direction is not None:
+                parts.append(f.color_in_direction.weight)
+            self.color_in.weight.copy_(torch.cat(parts, 1))
+            self.color_in.bias.copy_(f.color_in_feature.bias)
+        self.deformation_dim, self.appearance_dim = f.deformation_dim, f.appearance_dim
+
+    @staticmethod
+    def _encode(p, num_frequencies):
+        freqs = torch.pi * 2.0 ** torch.arange(num_frequencies, dtype=p.dtype)
+        scaled = (p[..., None, :] * freqs[:, None]).flatten(-2)
+        return torch.cat([p, torch.sin(scaled), torch.cos(scaled)], dim=-1)
+
+    def forward(self, positions, directions, deformation_latent, appearance_latent):
+        f = self.field
+        lead = positions.shape[:-1]
+        x = (positions - f.scene_center) / f.config.scene_radius
+        gx = self._encode(x, f.config.position_frequencies)
+        h = torch.relu(self.density_in(torch.cat([gx, deformation_latent[..., None, :].expand(*lead, -1)], -1)))
+        for layer in f.density_hidden:
+            h = torch.relu(layer(h))
+        sigma = nn.functional.softplus(f.density_out(h)[..., 0] + f.config.density_bias)
+        parts = [f.feature_out(h), appearance_latent[..., None, :].expand(*lead, -1)]
+        if f.color_in_direction is not None:
+            gd = self._encode(directions, f.config.direction_frequencies)
+            parts.append(gd[..., None, :].expand(*lead, -1))
+        rgb = torch.sigmoid(f.color_out(torch.relu(self.color_in(torch.cat(parts, -1)))))
+        return sigma, rgb
+
+
+def make_batch() -> TensorDict:
+    g = torch.Generator().manual_seed(0)
+    angles = torch.arange(VIEWS) * (2 * torch.pi / VIEWS)
+    eyes = torch.stack([0.5 * torch.cos(angles), 0.5 * torch.sin(angles), torch.full_like(angles, 0.35)], -1)
+    cloud = torch.cat([torch.randn(1, POINTS, 3, generator=g) * 0.05, torch.rand(1, POINTS, 3, generator=g)], -1)
+    return TensorDict(
+        point_cloud=cloud,
+        rgb=torch.randint(0, 256, (1, VIEWS, IMAGE, IMAGE, 3), dtype=torch.uint8, generator=g),
+        intrinsics=intrinsics_from_fov(0.8, IMAGE, IMAGE).expand(1, VIEWS, 3, 3).clone(),
+        extrinsics=look_at(eyes, torch.zeros(VIEWS, 3))[None],
+        batch_size=[1],
+    )
+
+
+def make_loss(variant: str) -> NeRFLoss:
+    torch.manual_seed(0)
+    field = ConditionalNeRF()
+    if variant == "concat":
+        field = ConcatField(field)
+    elif variant == "compiled":
+        field = torch.compile(field, dynamic=False)
+    renderer = NeRFRenderer(field, num_samples=NUM_SAMPLES)
+    return NeRFLoss(PointNetEncoder(), renderer, num_rays=NUM_RAYS)
+
+
+def step(loss: NeRFLoss, batch: TensorDict, variant: str) -> None:
+    loss.zero_grad(set_to_none=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=variant == "bf16"):
+        out = loss(batch.clone())
+    out["loss_rec"].backward()
+
+
+def matmul_gflops(dtype=torch.float32, n: int = 2048, repeats: int = 5) -> float:
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    a @ b
+    best = min(_timed(lambda: a @ b) for _ in range(repeats))
+    return 2 * n**3 / best / 1e9
+
+
+def _timed(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * resource.getpagesize()
+
+
+def memory_probe(variant: str) -> int:
+    """Peak RSS increase (bytes) over one step, after a warm-up step in the same fresh process."""
+    torch.set_num_threads(torch.get_num_threads())
+    loss, batch = make_loss(variant), make_batch()
+    step(loss, batch, variant)
+    loss.zero_grad(set_to_none=True)
+    base = _rss_bytes()
+    peak_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    step(loss, batch, variant)
+    peak_after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    # the high-water mark of the warm-up and the timed step, above the RSS between them (grads freed)
+    return max(peak_after, peak_before) - base
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5, help="timed rounds (one step per variant each)")
+    parser.add_argument("--compile", action="store_true", help="also time the torch.compile'd field")
+    parser.add_argument("--bf16", action="store_true", help="also time bfloat16 autocast")
+    parser.add_argument("--memory-probe", help=argparse.SUPPRESS)
+    parser.add_argument("--json", help="also write the results to this file")
+    args = parser.parse_args()
+    if args.memory_probe:
+        print(memory_probe(args.memory_probe))
+        return
+
+    variants = ["concat", "factorised"] + (["compiled"] if args.compile else []) + (["bf16"] if args.bf16 else [])
+    batch = make_batch()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {NUM_RAYS} rays x {NUM_SAMPLES} samples, "
+          f"{VIEWS} views of {IMAGE}^2, {POINTS} points")
+    # the two formulations compute the same function
+    ref, fac = make_loss("concat"), make_loss("factorised")
+    o, d = torch.zeros(4, 3), nn.functional.normalize(torch.randn(4, 3), dim=-1)
+    x = o[:, None] + torch.rand(4, 8, 1) * d[:, None]
+    e_d, e_a = torch.randn(4, 64), torch.randn(4, 16)
+    assert torch.allclose(ref.renderer.field(x, d, e_d, e_a)[1], fac.renderer.field(x, d, e_d, e_a)[1], atol=1e-5)
+
+    losses = {v: make_loss(v) for v in variants}
+    first_step_s, flops = {}, {}
+    for v, loss in losses.items():
+        first_step_s[v] = _timed(functools.partial(step, loss, batch, v))  # includes compilation if any
+        step(loss, batch, v)
+        with FlopCounterMode(display=False) as counter:
+            step(loss, batch, v)
+        flops[v] = counter.get_total_flops()
+    # Rounds interleave the variants and a fresh sgemm measurement, so that load from other processes on a
+    # shared machine hits every variant alike; each round's fraction uses that round's sgemm throughput.
+    times = {v: [] for v in variants}
+    fractions = {v: [] for v in variants}
+    peaks32, peaks16 = [], []
+    for _ in range(args.repeats):
+        peaks32.append(matmul_gflops(torch.float32, repeats=2))
+        if args.bf16:
+            peaks16.append(matmul_gflops(torch.bfloat16, repeats=2))
+        for v, loss in losses.items():
+            dt = _timed(functools.partial(step, loss, batch, v))
+            times[v].append(dt)
+            peak = peaks16[-1] if v == "bf16" else peaks32[-1]
+            fractions[v].append(flops[v] / dt / 1e9 / peak)
+    peak32 = statistics.median(peaks32)
+    peak16 = statistics.median(peaks16) if peaks16 else None
+    print(f"dense matmul 2048^3 (median of rounds): float32 {peak32:.1f} GFLOP/s"
+          + (f", bfloat16 {peak16:.1f} GFLOP/s" if peak16 else ""))
+    rows = []
+    for v in variants:
+        ms = statistics.median(times[v]) * 1e3
+        gflops = flops[v] / (ms / 1e3) / 1e9
+        probe = subprocess.run([sys.executable, __file__, "--memory-probe", v], capture_output=True, text=True)
+        mem = int(probe.stdout.strip().splitlines()[-1]) / 2**20 if probe.returncode == 0 else float("nan")
+        frac = statistics.median(fractions[v])
+        rows.append(dict(variant=v, ms=ms, ms_min=min(times[v]) * 1e3, gflop=flops[v] / 1e9, gflops=gflops,
+                         fraction=frac, peak_mib=mem, first_step_s=first_step_s[v]))
+        print(f"{v:>10}: {ms:8.1f} ms/step (min {min(times[v]) * 1e3:.1f}), {flops[v] / 1e9:6.2f} GFLOP, "
+              f"{gflops:6.1f} GFLOP/s, fraction of matmul peak {frac:.3f}, step peak memory {mem:7.1f} MiB, "
+              f"first step {first_step_s[v]:.1f} s", flush=True)
+    base = rows[0]
+    for r in rows[1:]:
+        print(f"{r['variant']} vs {base['variant']}: {base['ms'] / r['ms']:.2f}x faster, "
+              f"fraction {r['fraction'] / base['fraction']:.2f}x, memory {r['peak_mib'] / base['peak_mib']:.2f}x")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(dict(matmul_gflops_fp32=peak32, matmul_gflops_bf16=peak16, rows=rows), f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
