@@ -36,7 +36,7 @@ venv: $(VENV)/.installed
 setup: system-deps venv
 
 quickstart: setup
-	$(PY) -m deformnet_rl.quickstart
+	$(VENV)/bin/deformnet-rl train task=pinch preset=cpu $(ARGS)
 
 test: setup
 	$(PY) -m pytest $(PYTEST_ARGS)

@@ -7,7 +7,13 @@ import textwrap
 import pytest
 import torch
 
-from deformnet_rl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from deformnet_rl.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
 
 
 def test_checkpoint_roundtrip_restores_tensors_and_rng(tmp_path):

@@ -6,10 +6,10 @@ import stat
 import numpy as np
 import pytest
 import torch
+
 from deformnet_envs import maniskill2_levels as levels
 from deformnet_envs.backends import maniskill2 as ms2
 from deformnet_envs.backends.base import CameraSpec
-
 from deformnet_rl.cameras import intrinsics_from_fov, look_at, unproject_depth
 
 # The level format is HDF5: saving and loading levels needs h5py, the rest of this file does not.

@@ -71,7 +71,7 @@ class SyntheticPokeEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
     def __init__(self, num_views: int = 2, resolution: int = 32, randomize_lighting: bool = False,
-                 goal_split: str = "train", max_steps: int = 3, success_threshold: float = 0.002,
+                 goal_split: str = "train", max_steps: int = 3, success_threshold: float = 0.0005,
                  preset: str = "cpu", device: str = "cpu", render_mode: str | None = None):
         if device != "cpu":
             raise ValueError(f"device: the synthetic task runs on the cpu only, got {device!r}")

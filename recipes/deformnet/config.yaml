@@ -45,6 +45,8 @@ representation:
   batch_size: 4              # observations per step
   num_rays: 512              # random rays per observation across all views
   lr: 5.0e-4
+  nerf_hidden_dim: 256       # width of the density MLP (the paper's feature F stays 256-d)
+  nerf_layers: 4             # hidden layers of the density MLP
   num_samples: 32            # coarse samples per ray
   num_fine_samples: 0        # hierarchical samples (0: off)
   near: 0.15

@@ -6,6 +6,7 @@ was killed, from its last checkpoint.
 """
 from __future__ import annotations
 
+import resource
 import time
 from pathlib import Path
 
@@ -17,9 +18,8 @@ from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 from tqdm.auto import tqdm
 
-from deformnet_rl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from deformnet_recipes.deformnet.deformnet_utils import (
-    ENV_METRICS,
+    UNSTORED_KEYS,
     log_scalars,
     make_env,
     make_logger,
@@ -30,13 +30,19 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_world_model,
     markdown_table,
     refresh_embeddings,
-    storage_transform,
     summarise,
     validate_config,
     with_embedding_slots,
     write_results,
 )
 from deformnet_recipes.deformnet.evaluation import evaluate_policy, save_episode_strip
+from deformnet_rl.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
 
 
 def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: int, progress: dict, desc: str,
@@ -48,12 +54,9 @@ def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: i
         return
     collector = Collector(env, policy, frames_per_batch=max_steps, total_frames=remaining * max_steps,
                           split_trajs=False, reset_at_each_iter=True)
-    drop = storage_transform()
     with tqdm(total=episodes, initial=done_before, desc=desc, unit="traj") as bar:
         for batch in collector:
-            batch = drop(batch.exclude("state", "belief", "previous_action", ("next", "state"),
-                                       ("next", "belief"), ("next", "previous_action"), "embedding",
-                                       "goal_embedding", strict=False))
+            batch = batch.exclude(*UNSTORED_KEYS)
             traj = batch.get(("collector", "traj_ids"))
             # ids restart in every collector: offset them so that slices never join two trajectories
             batch.set(("collector", "traj_ids"), traj - traj.min() + progress["next_traj_id"])
@@ -73,7 +76,12 @@ def main(cfg: DictConfig) -> dict:
     ckpt_path = out / "checkpoint.pt"
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
-    timings: dict[str, float] = {}
+    timings: dict[str, float] = {}  # wall seconds per stage, summed over rounds
+    peak_rss_mb: dict[str, float] = {}  # process peak RSS (MiB) when each stage last ended
+
+    def mark(stage: str, t0: float, accumulate: bool = True) -> None:
+        timings[stage] = (timings.get(stage, 0.0) if accumulate else 0.0) + time.perf_counter() - t0
+        peak_rss_mb[stage] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
     env = make_env(cfg, goal_split="train", seed=cfg.seed)
     encoder, renderer = make_representation(cfg, env)
@@ -85,22 +93,20 @@ def main(cfg: DictConfig) -> dict:
     logger = make_logger(cfg, out)
     progress = {"round": 0, "collected": 0, "next_traj_id": 0, "rep_updates": 0, "dyn_updates": 0}
 
+    buffer_dir = out / "buffer"
+
     def checkpoint():
-        buffer_dir = out / f"buffer_state_{progress['collected']}_{progress['round']}"
-        if not buffer_dir.exists():
-            sequences.dumps(buffer_dir)
+        # The frames are already on disk (memmap in buffer/storage); dumping in place writes only the
+        # metadata. The checkpoint records the length so that frames written after it are dropped on resume.
+        sequences.dumps(buffer_dir)
         save_checkpoint(
             {"progress": dict(progress), "encoder": encoder.state_dict(), "renderer": renderer.state_dict(),
              "world_model": world_model.state_dict(), "rep_optim": rep_optim.state_dict(),
-             "dyn_optim": dyn_optim.state_dict(), "rng": rng_state(), "buffer_dir": str(buffer_dir),
-             "config": OmegaConf.to_container(cfg, resolve=True), "timings": timings},
+             "dyn_optim": dyn_optim.state_dict(), "rng": rng_state(), "buffer_len": len(sequences),
+             "config": OmegaConf.to_container(cfg, resolve=True), "timings": timings,
+             "peak_rss_mb": peak_rss_mb},
             ckpt_path,
         )
-        for old in out.glob("buffer_state_*"):
-            if old != buffer_dir and old.is_dir():
-                import shutil
-
-                shutil.rmtree(old, ignore_errors=True)
 
     if cfg.resume and ckpt_path.exists():
         try:
@@ -112,9 +118,14 @@ def main(cfg: DictConfig) -> dict:
         world_model.load_state_dict(state["world_model"])
         rep_optim.load_state_dict(state["rep_optim"])
         dyn_optim.load_state_dict(state["dyn_optim"])
-        sequences.loads(state["buffer_dir"])
+        sequences.loads(buffer_dir)
+        if len(sequences) != state["buffer_len"]:
+            # killed between the buffer's metadata and the checkpoint: forget the frames after it
+            sequences.storage._len = state["buffer_len"]
+            sequences._writer._cursor = state["buffer_len"] % cfg.collect.buffer_size
         progress.update(state["progress"])
         timings.update(state["timings"])
+        peak_rss_mb.update(state["peak_rss_mb"])
         set_rng_state(state["rng"])
         print(f"resumed from {ckpt_path}: {progress}")
     elif cfg.resume:
@@ -128,17 +139,17 @@ def main(cfg: DictConfig) -> dict:
     if progress["round"] == 0:
         collect(env, None, cfg.collect.random_trajectories, max_steps, sequences, emb_dim, progress,
                 "collect (random)", checkpoint)
-    timings["collect_random"] = timings.get("collect_random", 0.0) + time.perf_counter() - t0
+    mark("collect_random", t0)
 
     for round_ in range(progress["round"], cfg.collect.rounds + 1):
         target_collected = cfg.collect.random_trajectories + round_ * cfg.collect.trajectories_per_round
         if round_ > 0 and progress["collected"] < target_collected:
             t0 = time.perf_counter()
             policy = make_policy(cfg, encoder.eval(), world_model.eval(), env)
-            mpc_env = TransformedEnv(env, policy.make_tensordict_primer()) if policy is not None else env
+            mpc_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if policy is not None else env
             collect(mpc_env, policy, target_collected, max_steps, sequences, emb_dim, progress,
                     f"collect (round {round_}, {cfg.planner})", checkpoint)
-            timings["collect_mpc"] = timings.get("collect_mpc", 0.0) + time.perf_counter() - t0
+            mark("collect_mpc", t0)
 
         # -- stage 2 + 3: representation and dynamics, embeddings refreshed every `refresh_every` -------
         rep_target = (round_ + 1) * cfg.representation.updates
@@ -161,7 +172,7 @@ def main(cfg: DictConfig) -> dict:
                     log_scalars(logger, {"representation/loss_rec": float(losses["loss_rec"]),
                                          "representation/psnr": float(losses["psnr"])}, progress["rep_updates"])
                     bar.set_postfix(psnr=f"{float(losses['psnr']):.1f}")
-            timings["representation"] = timings.get("representation", 0.0) + time.perf_counter() - t0
+            mark("representation", t0)
             t0 = time.perf_counter()
             refresh_embeddings(sequences, encoder)
             n_dyn = min(block, dyn_target - progress["dyn_updates"])
@@ -180,7 +191,7 @@ def main(cfg: DictConfig) -> dict:
                     log_scalars(logger, {f"dynamics/{k}": float(v) for k, v in losses.items()},
                                 progress["dyn_updates"])
                     bar.set_postfix(kl=f"{float(losses['kl']):.2f}", reward_mae=f"{float(losses['reward_mae']):.3f}")
-            timings["dynamics"] = timings.get("dynamics", 0.0) + time.perf_counter() - t0
+            mark("dynamics", t0)
             checkpoint()
         bar.close()
         progress["round"] = round_ + 1
@@ -204,10 +215,10 @@ def main(cfg: DictConfig) -> dict:
         if cfg.evaluation.video and trajectories:
             save_episode_strip(trajectories[0], out / f"episode_{label.split()[0].lower()}.png", logger=logger,
                                tag=f"evaluation/{label}")
-    timings["evaluate"] = time.perf_counter() - t0
+    mark("evaluate", t0, accumulate=False)
     header, sep = rows[0].splitlines()[:2]
     table = "\n".join([header, sep, *[r.splitlines()[2] for r in rows]])
-    write_results(out, results, table, timings)
+    write_results(out, results, table, {"seconds": timings, "peak_rss_mb": peak_rss_mb})
     print(f"\n{cfg.task.name} ({cfg.preset.name} preset), {cfg.evaluation.episodes} episodes on "
           f"{cfg.evaluation.goal_split} goals:\n{table}\n")
     print("stage wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()))

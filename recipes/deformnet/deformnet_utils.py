@@ -13,10 +13,10 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+from torchrl.data import Categorical, Composite, LazyMemmapStorage, TensorDictReplayBuffer, Unbounded
 from torchrl.data.replay_buffers.samplers import RandomSampler, SliceSampler
-from torchrl.envs import Compose, ExcludeTransform, GymEnv, InitTracker, TransformedEnv
-from torchrl.envs.gym_like import default_info_dict_reader
+from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv
+from torchrl.envs.gym_like import BaseInfoDictReader
 from torchrl.modules import CEMPlanner, MPPIPlanner
 
 from deformnet_rl.modules.nerf import ConditionalNeRF
@@ -42,13 +42,18 @@ __all__ = [
     "make_logger",
     "refresh_embeddings",
     "ENV_METRICS",
+    "UNSTORED_KEYS",
+    "EnvMetricsReader",
 ]
 
 CONFIG_DIR = Path(__file__).parent
 # Metrics the task envs put in `info` (deformnet_envs.env.DeformableEnv) and the recipe reads back.
 ENV_METRICS = ("chamfer_distance", "earth_movers_distance", "soft_iou", "d2cd")
-# Entries the recipe never trains on: depth is only needed to fuse the cloud, particles only for metrics.
-_UNSTORED = ("depth", "goal_depth", "goal_rgb", "particles", "goal_particles")
+# Entries never stored: depth only serves the fusion, particles only the metrics, and the MPC policy's
+# latent and embeddings are recomputed from the stored clouds (refresh_embeddings).
+_UNSTORED = ("depth", "goal_depth", "goal_rgb", "particles", "goal_particles", "state", "belief",
+             "previous_action", "embedding", "goal_embedding")
+UNSTORED_KEYS = (*_UNSTORED, *[("next", k) for k in _UNSTORED])
 
 
 # ----------------------------------------------------------------------------------------------- config
@@ -108,6 +113,33 @@ def validate_config(cfg: DictConfig) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ env
+class EnvMetricsReader(BaseInfoDictReader):
+    """Copies the task env's metrics from ``info`` into the tensordict.
+
+    TorchRL's ``default_info_dict_reader`` expects numpy values; the task envs report python floats and
+    bools, which this reader converts with a fixed spec (float32 metrics, bool flags).
+    """
+
+    def __init__(self, metrics=ENV_METRICS, flags=("success", "unstable")):
+        self.metrics, self.flags = tuple(metrics), tuple(flags)
+        self._info_spec = Composite(
+            {**{k: Unbounded((), dtype=torch.float32) for k in self.metrics},
+             **{k: Categorical(2, (), dtype=torch.bool) for k in self.flags}},
+            shape=[],
+        )
+
+    def __call__(self, info_dict, tensordict):
+        for key in self.metrics:
+            tensordict.set(key, torch.tensor(float(info_dict[key]), dtype=torch.float32))
+        for key in self.flags:
+            tensordict.set(key, torch.tensor(bool(info_dict[key])))
+        return tensordict
+
+    @property
+    def info_spec(self):
+        return self._info_spec
+
+
 def make_env(cfg: DictConfig, *, goal_split: str = "train", seed: int | None = None) -> TransformedEnv:
     """The task env through TorchRL: ``GymEnv`` + fused point clouds (current and goal) + ``InitTracker``.
 
@@ -129,7 +161,7 @@ def make_env(cfg: DictConfig, *, goal_split: str = "train", seed: int | None = N
     if cfg.env.resolution is not None:
         kwargs["resolution"] = cfg.env.resolution
     base = GymEnv(cfg.task.env_id, **kwargs)
-    base.set_info_dict_reader(default_info_dict_reader([*ENV_METRICS, "success", "unstable"]))
+    base.set_info_dict_reader(EnvMetricsReader())
     env = TransformedEnv(
         base,
         Compose(
@@ -142,11 +174,6 @@ def make_env(cfg: DictConfig, *, goal_split: str = "train", seed: int | None = N
     return env
 
 
-def storage_transform() -> ExcludeTransform:
-    """Drops what the trainers never read before frames go to disk."""
-    return ExcludeTransform(*_UNSTORED, *[("next", k) for k in _UNSTORED])
-
-
 # ------------------------------------------------------------------------------------ representation
 def make_representation(cfg: DictConfig, env) -> tuple[PointNetEncoder, NeRFRenderer]:
     """PointNet encoder + conditional NeRF renderer sized by ``cfg.representation``."""
@@ -157,6 +184,7 @@ def make_representation(cfg: DictConfig, env) -> tuple[PointNetEncoder, NeRFRend
     encoder = PointNetEncoder(deformation_dim=r.deformation_dim, appearance_dim=r.appearance_dim,
                               position_center=center, position_scale=radius / 2)
     field = ConditionalNeRF(deformation_dim=r.deformation_dim, appearance_dim=r.appearance_dim,
+                            hidden_dim=r.nerf_hidden_dim, num_density_layers=r.nerf_layers,
                             scene_center=center, scene_radius=radius)
     renderer = NeRFRenderer(field, near=r.near, far=r.far, num_samples=r.num_samples,
                             num_importance_samples=r.num_fine_samples)
@@ -210,9 +238,10 @@ def make_policy(cfg: DictConfig, encoder, world_model, env):
 def make_replay_buffer(cfg: DictConfig, output_dir: Path) -> tuple[TensorDictReplayBuffer, TensorDictReplayBuffer]:
     """Two views of one on-disk ``LazyMemmapStorage``: sequences for the RSSM, frames for the NeRF.
 
-    The storage lives in ``output_dir/buffer`` and survives a crash; its cursor is checkpointed.
+    The frames live in ``output_dir/buffer/storage`` and survive a crash; ``buffer.dumps(output_dir /
+    "buffer")`` then only writes metadata (the data is already there).
     """
-    scratch = output_dir / "buffer"
+    scratch = output_dir / "buffer" / "storage"
     storage = LazyMemmapStorage(cfg.collect.buffer_size, scratch_dir=scratch, existsok=True)
     d = cfg.dynamics
     sequences = TensorDictReplayBuffer(
@@ -249,7 +278,7 @@ def refresh_embeddings(buffer: TensorDictReplayBuffer, encoder: PointNetEncoder,
             batch_size=[len(idx)],
         )
         td.update(update)
-        storage.set(idx, td)
+        storage.set(idx, td, set_cursor=False)  # an in-place update, not a new write
     encoder.train(was_training)
 
 
@@ -308,9 +337,10 @@ def markdown_table(summary: dict, label: str) -> str:
     return "\n".join([head, sep, row])
 
 
-def write_results(output_dir: Path, results: dict, table: str, timings: dict) -> None:
-    """``metrics.json`` (per method: summary and episodes; stage wall times) and ``metrics.md`` (the table)."""
+def write_results(output_dir: Path, results: dict, table: str, stages: dict) -> None:
+    """``metrics.json`` (per method: summary and episodes; per stage: wall time and peak memory) and
+    ``metrics.md`` (the table)."""
     output_dir.mkdir(parents=True, exist_ok=True)
-    payload = {"methods": results, "stage_seconds": timings}
+    payload = {"methods": results, "stages": stages}
     (output_dir / "metrics.json").write_text(json.dumps(payload, indent=2))
     (output_dir / "metrics.md").write_text(table + "\n")

@@ -24,7 +24,7 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
         ``(episodes, trajectories)``: per episode the env's metrics after its last step (plus ``steps``,
         ``success``, ``unstable``), and per episode the ``(T+1, V, H, W, 3)`` views and the goal's views.
     """
-    run_env = TransformedEnv(env, policy.make_tensordict_primer()) if policy is not None else env
+    run_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if policy is not None else env
     results, trajectories = [], []
     for i in tqdm(range(episodes), desc=desc, unit="episode"):
         run_env.set_seed(seed + i)
@@ -40,7 +40,8 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
 
 
 def save_episode_strip(trajectory: dict, path: Path, *, logger=None, tag: str = "episode") -> Path:
-    """A PNG grid (rows: views, columns: steps, last column: the goal) of one episode, and a video log."""
+    """A PNG grid (rows: views, columns: steps, last column: the goal) and a GIF of one episode; logged as a
+    video to wandb when the logger is a ``WandbLogger``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -65,14 +66,19 @@ def save_episode_strip(trajectory: dict, path: Path, *, logger=None, tag: str = 
     path = Path(path)
     fig.savefig(path, dpi=100)
     plt.close(fig)
-    if logger is not None:
-        # (T, C, H, W) video of the views side by side
-        frames = np.concatenate(list(views.transpose(1, 0, 2, 3, 4)), axis=2)
-        video = torch.from_numpy(frames).permute(0, 3, 1, 2)[None]
+    # the episode as an animated GIF (views side by side, then the goal), viewable anywhere
+    from PIL import Image
+
+    frames = [np.concatenate([*views[t], np.full_like(goal[0][:, :4], 255), *goal], axis=1) for t in range(steps)]
+    gif = path.with_suffix(".gif")
+    Image.fromarray(frames[0]).save(gif, save_all=True, append_images=[Image.fromarray(f) for f in frames[1:]],
+                                    duration=700, loop=0)
+    if logger is not None and type(logger).__name__ == "WandbLogger":
+        video = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2)[None]  # (1, T, C, H, W)
         try:
             logger.log_video(tag, video, fps=2)
         except Exception as err:  # noqa: BLE001 - a missing video codec must not lose the results
-            print(f"video logging skipped ({type(err).__name__}: {err}); the PNG strip is at {path}")
+            print(f"video logging skipped ({type(err).__name__}: {err}); the episode is in {gif}")
     return path
 
 

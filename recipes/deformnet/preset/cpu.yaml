@@ -4,3 +4,16 @@ preset:
   name: cpu
 env:
   preset: cpu
+collect:
+  random_trajectories: 6
+  rounds: 1
+  trajectories_per_round: 2
+representation:
+  nerf_hidden_dim: 128
+  nerf_layers: 3
+  updates: 200
+  batch_size: 2
+dynamics:
+  updates: 200
+evaluation:
+  episodes: 4

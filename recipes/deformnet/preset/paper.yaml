@@ -13,6 +13,8 @@ collect:
   trajectories_per_round: 20
   buffer_size: 100000
 representation:
+  nerf_hidden_dim: 256
+  nerf_layers: 8          # NeRF's depth
   updates: 1000
   batch_size: 8
   num_rays: 4096

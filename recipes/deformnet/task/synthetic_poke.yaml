@@ -1,0 +1,19 @@
+# @package _global_
+# Analytic poke task without a simulator (deformnet_envs.synthetic_poke): for tests and quick checks of
+# the pipeline, not one of the paper's tasks.
+task:
+  name: synthetic_poke
+  env_id: DeformNet/SyntheticPoke-v0
+  metrics: [chamfer_distance, earth_movers_distance, soft_iou]
+  table_scale: {chamfer_distance: 100.0, earth_movers_distance: 100.0}
+env:
+  num_views: 2
+  resolution: 32
+  max_steps: 3
+  num_points: 256
+  bounds: [[-0.06, -0.06, 0.001], [0.06, 0.06, 0.05]]
+representation:
+  near: 0.05
+  far: 0.3
+dynamics:
+  sequence_length: 2

@@ -1,0 +1,120 @@
+"""The recipe end to end on the analytic SyntheticPoke task: all stages, kill and resume, bad checkpoints."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from hydra import compose, initialize_config_module
+
+from deformnet_recipes.deformnet import deformnet
+from deformnet_rl.checkpoint import load_checkpoint
+
+TINY = [
+    "task=synthetic_poke",
+    "logger.backend=csv",
+    "collect.random_trajectories=3",
+    "collect.rounds=1",
+    "collect.trajectories_per_round=1",
+    "representation.updates=6",
+    "representation.batch_size=2",
+    "representation.num_rays=64",
+    "representation.num_samples=8",
+    "representation.nerf_hidden_dim=32",
+    "representation.nerf_layers=2",
+    "representation.deformation_dim=16",
+    "representation.appearance_dim=8",
+    "dynamics.updates=6",
+    "dynamics.refresh_every=3",
+    "dynamics.batch_size=2",
+    "dynamics.sequence_length=2",
+    "dynamics.belief_dim=16",
+    "dynamics.hidden_dim=16",
+    "dynamics.num_categoricals=4",
+    "dynamics.num_classes=4",
+    "planning.num_candidates=8",
+    "planning.top_k=2",
+    "planning.optim_steps=2",
+    "evaluation.episodes=2",
+]
+
+
+def _cfg(tmp_path, extra=()):
+    with initialize_config_module(config_module="deformnet_recipes.deformnet", version_base="1.3"):
+        return compose(config_name="config", overrides=[*TINY, f"output_dir={tmp_path}", *extra])
+
+
+def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
+    results = deformnet.main(_cfg(tmp_path))
+    assert set(results) == {"DeformNet", "Random"}
+    payload = json.loads((tmp_path / "metrics.json").read_text())
+    for method in ("DeformNet", "Random"):
+        summary = payload["methods"][method]["summary"]
+        assert summary["chamfer_distance"]["n"] == 2
+        assert 0.0 < summary["chamfer_distance"]["mean"] < 10.0  # cm (x100), a 6 cm slab
+        assert len(payload["methods"][method]["episodes"]) == 2
+    table = (tmp_path / "metrics.md").read_text()
+    assert "| DeformNet |" in table and "| Random |" in table and "CD (x100)" in table
+    stages = {"collect_random", "representation", "dynamics", "collect_mpc", "evaluate"}
+    assert set(payload["stages"]["seconds"]) == stages and set(payload["stages"]["peak_rss_mb"]) == stages
+    assert all(v > 0 for v in payload["stages"]["peak_rss_mb"].values())
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert state["progress"]["round"] == 2
+    assert state["progress"]["collected"] == 4  # 3 random + 1 MPC trajectory
+    assert state["buffer_len"] == 4 * 3  # every trajectory runs max_steps = 3 frames
+    assert (tmp_path / "episode_deformnet.png").exists()
+
+
+def test_recipe_resumes_after_sigkill_without_losing_or_repeating_work(tmp_path):
+    overrides = [*TINY, f"output_dir={tmp_path}", "representation.updates=40", "dynamics.updates=40",
+                 "dynamics.refresh_every=5", "evaluation.episodes=1", "collect.rounds=0"]
+    cmd = [sys.executable, "-m", "deformnet_recipes.cli", "train", *overrides]
+    env = {**os.environ, "HYDRA_FULL_ERROR": "1"}
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    ckpt = tmp_path / "checkpoint.pt"
+    deadline = time.time() + 300
+    killed_at = None
+    while time.time() < deadline and proc.poll() is None:
+        if ckpt.exists():
+            try:
+                progress = load_checkpoint(ckpt)["progress"]
+            except Exception:  # noqa: BLE001 - being replaced right now; the next poll reads it
+                progress = {}
+            if progress.get("rep_updates", 0) >= 5:  # in the middle of training
+                proc.send_signal(signal.SIGKILL)
+                killed_at = progress
+                break
+        time.sleep(0.2)
+    proc.wait(timeout=60)
+    assert killed_at is not None, "the run finished or stalled before it could be killed mid-training"
+    assert not (tmp_path / "metrics.json").exists()
+    done = subprocess.run([*cmd, "resume=true"], capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "resumed from" in done.stdout
+    state = load_checkpoint(ckpt)
+    assert state["progress"]["rep_updates"] == 40 and state["progress"]["dyn_updates"] == 40
+    assert state["progress"]["collected"] == 3 and state["buffer_len"] == 9  # no trajectory collected twice
+    assert (tmp_path / "metrics.json").exists()
+
+
+def test_resume_from_a_corrupt_checkpoint_names_it_and_keeps_the_previous(tmp_path):
+    cfg = _cfg(tmp_path, ["collect.rounds=0", "evaluation.episodes=1"])
+    deformnet.main(cfg)
+    ckpt = tmp_path / "checkpoint.pt"
+    prev = tmp_path / "checkpoint.pt.prev"
+    assert prev.exists()
+    prev_bytes = prev.read_bytes()
+    ckpt.write_bytes(ckpt.read_bytes()[:1000])
+    with pytest.raises(SystemExit, match=r"corrupt.*checkpoint\.pt\.prev is intact"):
+        deformnet.main(_cfg(tmp_path, ["collect.rounds=0", "evaluation.episodes=1", "resume=true"]))
+    assert prev.read_bytes() == prev_bytes
+    assert load_checkpoint(prev)["progress"]["round"] >= 0
+
+
+def test_recipe_rejects_unknown_keys_before_doing_any_work(tmp_path):
+    cfg = _cfg(tmp_path, ["+planning.horizn=3"])
+    with pytest.raises(ValueError, match="unknown config key"):
+        deformnet.main(cfg)
+    assert not (tmp_path / "checkpoint.pt").exists()
