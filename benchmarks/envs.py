@@ -19,9 +19,10 @@ import os
 import statistics
 import time
 
-import deformnet_envs  # noqa: F401 - registers the envs
 import gymnasium as gym
 import numpy as np
+
+import deformnet_envs  # noqa: F401 - registers the envs
 
 # A fixed, mid-range action per task, so runs compare.
 ACTIONS = {

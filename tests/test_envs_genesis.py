@@ -9,15 +9,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
 from deformnet_envs.backends.genesis import genesis_available
 
 _OK, _WHY = genesis_available()
 pytestmark = [pytest.mark.genesis, pytest.mark.skipif(not _OK, reason=f"genesis unavailable: {_WHY}")]
 
 if _OK:
-    import deformnet_envs  # noqa: F401 - registers the envs
     import gymnasium as gym
 
+    import deformnet_envs  # noqa: F401 - registers the envs
     from deformnet_rl.metrics import chamfer_distance
 
 CENTRAL_PINCH = np.array([0.0, 0.0, -1.0, 0.0, -0.5], dtype=np.float32)
