@@ -64,7 +64,8 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     assert state["progress"]["round"] == 2
     assert state["progress"]["collected"] == 4  # 3 random + 1 MPC trajectory
     assert state["buffer_len"] == 4 * 3  # every trajectory runs max_steps = 3 frames
-    assert (tmp_path / "episode_deformnet.png").exists()
+    assert (tmp_path / "episode_deformnet.png").exists() and (tmp_path / "episode_deformnet.gif").exists()
+    assert (tmp_path / "model_round0.png").exists() and (tmp_path / "model_round1.png").exists()
 
 
 def test_recipe_resumes_after_sigkill_without_losing_or_repeating_work(tmp_path):

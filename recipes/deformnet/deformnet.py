@@ -35,7 +35,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     with_embedding_slots,
     write_results,
 )
-from deformnet_recipes.deformnet.evaluation import evaluate_policy, save_episode_strip
+from deformnet_recipes.deformnet.evaluation import evaluate_policy, save_episode_strip, save_model_figures
 from deformnet_rl.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -194,6 +194,8 @@ def main(cfg: DictConfig) -> dict:
             mark("dynamics", t0)
             checkpoint()
         bar.close()
+        save_model_figures(out / f"model_round{round_}.png", encoder, renderer, world_model, sequences.storage,
+                           max_steps, logger=logger, step=progress["rep_updates"])
         progress["round"] = round_ + 1
         checkpoint()
 

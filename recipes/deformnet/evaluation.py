@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from tqdm.auto import tqdm
 
@@ -134,3 +135,58 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
     write_results(out, results, table, {})
     print(table)
     return results
+
+
+@torch.no_grad()
+def save_model_figures(path: Path, encoder, renderer, world_model, storage, max_steps: int, *, logger=None,
+                       step: int = 0) -> Path:
+    """NeRF renders against the ground truth, and imagined future frames decoded by the NeRF (one PNG).
+
+    Takes the first stored trajectory: row 1 is the camera image (view 0) at every step; row 2 the NeRF
+    render of the cloud observed at that step; row 3 the RSSM's open-loop imagination from the first
+    observation under the recorded actions, its predicted embeddings ``[e_d | e_a]`` decoded by the NeRF.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from deformnet_rl.representation import render_latents, render_views
+
+    n = min(max_steps, len(storage))
+    traj = storage[torch.arange(n)]
+    ids = traj["collector", "traj_ids"]
+    n = int((ids == ids[0]).sum())
+    traj = traj[:n]
+    K, T = traj["intrinsics"][0], traj["extrinsics"][0]
+    H, W = traj["rgb"].shape[-3:-1]
+    truth = [traj["rgb"][0, 0]] + [traj["next", "rgb"][t, 0] for t in range(n)]
+    clouds = [traj["point_cloud"][0]] + [traj["next", "point_cloud"][t] for t in range(n)]
+    recon = [render_views(encoder, renderer, c, K[:1], T[:1], H, W)["rgb"][0] for c in clouds]
+    was = world_model.training
+    world_model.eval()
+    e0 = encoder.eval()(clouds[0][None])[0]
+    _, state, belief = world_model.initial_posterior(e0)
+    latent = TensorDict({"state": state, "belief": belief, "goal_embedding": e0}, [1])
+    imagined = world_model.imagine(latent, traj["action"][None].float())["next", "embedding_prediction"][0]
+    world_model.train(was)
+    d = encoder.deformation_dim
+    dreams = [recon[0]] + [render_latents(renderer, e[:d], e[d:], K[:1], T[:1], H, W)["rgb"][0] for e in imagined]
+    fig, axes = plt.subplots(3, n + 1, figsize=(1.7 * (n + 1), 5.3), squeeze=False)
+    for t in range(n + 1):
+        for row, image in enumerate((truth[t], recon[t], dreams[t])):
+            axes[row, t].imshow(torch.as_tensor(image).float().div(255 if image.dtype == torch.uint8 else 1).clamp(0, 1).numpy())
+            axes[row, t].set_axis_off()
+        axes[0, t].set_title("start" if t == 0 else f"step {t}", fontsize=8)
+    for row, label in enumerate(("camera", "NeRF of the observed cloud", "imagined (RSSM -> NeRF)")):
+        axes[row, 0].text(-0.1, 0.5, label, transform=axes[row, 0].transAxes, rotation=90, ha="right",
+                          va="center", fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    if logger is not None and type(logger).__name__ == "WandbLogger":
+        import wandb
+
+        logger.experiment.log({"figures/nerf_and_imagination": wandb.Image(str(path))}, step=step)
+    return path
