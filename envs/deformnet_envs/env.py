@@ -30,7 +30,7 @@ __all__ = ["DeformableEnv"]
 
 # Exact EMD is O(P^2) memory and time; it is reported on a fixed subsample of this many particles.
 _EMD_POINTS = 1024
-# A particle faster than this (m/s) means the explicit MPM step has blown up; tools move at 0.5 m/s.
+# A particle faster than this (m/s) means the explicit MPM step has blown up; tools move at 1 m/s.
 _MAX_PARTICLE_SPEED = 20.0
 
 

@@ -41,12 +41,13 @@ PRESETS: dict[str, Preset] = {
 
 @dataclass(frozen=True)
 class ToolMotion:
-    """Speeds of a primitive's tool motions (m/s). Slow enough for the tool to move a tenth of a cell per
-    substep at the default 5 mm / 5e-4 s, which keeps the MPM coupling stable."""
+    """Speeds of a primitive's tool motions (m/s). At 1 m/s a tool moves a fifth of a cell per substep at the
+    default 5 mm / 5e-4 s: every scripted goal stays stable (tests/test_envs_genesis.py, slow) and a
+    cpu-preset step takes 1.1-1.9 s, against 2.1-3.3 s at 0.5 m/s (benchmarks/envs.py, idle machine)."""
 
-    approach: float = 0.5
-    work: float = 0.5
-    release: float = 0.5
+    approach: float = 1.0
+    work: float = 1.0
+    release: float = 1.0
 
 
 class DeformableTask(abc.ABC):

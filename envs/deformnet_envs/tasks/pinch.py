@@ -12,7 +12,7 @@ d_g    minimal gap between the fingers                ``[0.008, 0.040]`` m (affi
 =====  =============================================  ===============================
 
 One primitive: the open fingers are placed just outside the material in their closing slab (so they
-never start inside it), close at 0.5 m/s until the gap is ``d_g``, open by 1 cm and are parked.
+never start inside it), close at 1 m/s until the gap is ``d_g``, open by 1 cm and are parked.
 """
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 Action (paper Sec. IV-B) ``{x0, y0}``, normalised to ``[-1, 1]^2``: the stick's axis at
 ``(0.025 a_0, 0.025 a_1)`` m over the 7 x 7 x 3 cm block. One primitive: the 2 x 2 cm stick is placed
-5 mm above the material under it, descends at 0.5 m/s until its tip is at the fixed poke height
+5 mm above the material under it, descends at 1 m/s until its tip is at the fixed poke height
 (1.2 cm above the table, i.e. a 1.8 cm deep dent in the untouched block), backs off 1 cm and is parked.
 """
 from __future__ import annotations

@@ -2,8 +2,8 @@
 
 Action (paper Sec. IV-B) ``{x0, y0, x1, y1}``, normalised to ``[-1, 1]^4``: a stroke from
 ``(0.035 a_0, 0.035 a_1)`` to ``(0.035 a_2, 0.035 a_3)`` m over the 9 x 9 x 2 cm slab. One primitive:
-the 2 x 2 cm stick is placed 5 mm above the clay at the start, descends at 0.5 m/s to the fixed writing
-depth (tip 1.2 cm above the table, 8 mm into the untouched slab), moves to the end point at 0.5 m/s,
+the 2 x 2 cm stick is placed 5 mm above the clay at the start, descends at 1 m/s to the fixed writing
+depth (tip 1.2 cm above the table, 8 mm into the untouched slab), moves to the end point at 1 m/s,
 rises back above the clay and is parked.
 
 Cost: ``1 - SIoU`` (paper: "the particle distances vary due to different writing orders for the same
