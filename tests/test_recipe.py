@@ -66,6 +66,14 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     assert state["buffer_len"] == 4 * 3  # every trajectory runs max_steps = 3 frames
     assert (tmp_path / "episode_deformnet.png").exists() and (tmp_path / "episode_deformnet.gif").exists()
     assert (tmp_path / "model_round0.png").exists() and (tmp_path / "model_round1.png").exists()
+    # deformnet-rl evaluate checkpoint=... re-runs the evaluation from the checkpoint's config
+    from deformnet_recipes.deformnet.evaluation import evaluate_checkpoint
+
+    again = evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episodes=1"])
+    assert again["DeformNet (icem)"]["summary"]["chamfer_distance"]["n"] == 1
+    assert (tmp_path / "evaluate" / "metrics.md").exists()
+    with pytest.raises(ValueError, match="unknown config key 'evaluation.episods'"):
+        evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episods=1"])
 
 
 def test_recipe_resumes_after_sigkill_without_losing_or_repeating_work(tmp_path):

@@ -89,6 +89,7 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
     ``overrides`` are ``key=value`` strings applied to the checkpoint's config; unknown keys are errors.
     Results go to ``<checkpoint folder>/evaluate/``.
     """
+    import yaml
     from omegaconf import OmegaConf
 
     from deformnet_recipes.deformnet.deformnet_utils import (
@@ -112,7 +113,7 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
         key, value = item.split("=", 1)
         if OmegaConf.select(cfg, key, default="__missing__") == "__missing__":
             raise ValueError(f"unknown config key {key!r} in override {item!r}")
-        OmegaConf.update(cfg, key, OmegaConf.create({"v": value})["v"] if value else value, merge=False)
+        OmegaConf.update(cfg, key, yaml.safe_load(value), merge=False)  # "3" -> 3, "null" -> None, as hydra
     validate_config(cfg)
     env = make_env(cfg, goal_split=cfg.evaluation.goal_split, seed=cfg.seed + 1000)
     encoder, renderer = make_representation(cfg, env)
