@@ -28,14 +28,12 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_replay_buffer,
     make_representation,
     make_world_model,
-    markdown_table,
     refresh_embeddings,
-    summarise,
     validate_config,
     with_embedding_slots,
     write_results,
 )
-from deformnet_recipes.deformnet.evaluation import evaluate_policy, save_episode_strip, save_model_figures
+from deformnet_recipes.deformnet.evaluation import compare_methods, save_model_figures
 from deformnet_rl.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -203,23 +201,9 @@ def main(cfg: DictConfig) -> dict:
     t0 = time.perf_counter()
     test_env = make_env(cfg, goal_split=cfg.evaluation.goal_split, seed=cfg.seed + 1000)
     encoder.eval(), renderer.eval(), world_model.eval()
-    methods = {"DeformNet" if cfg.planner == "icem" else f"DeformNet ({cfg.planner})":
-               make_policy(cfg, encoder, world_model, test_env)}
-    if cfg.evaluation.compare_random and cfg.planner != "random":
-        methods["Random"] = None
-    rows, results = [], {}
-    for label, policy in methods.items():
-        episodes, trajectories = evaluate_policy(test_env, policy, cfg.evaluation.episodes, max_steps,
-                                                 seed=cfg.seed + 1000, desc=f"evaluate ({label})")
-        summary = summarise(episodes, cfg.task.metrics, cfg.task.table_scale)
-        results[label] = {"summary": summary, "episodes": episodes}
-        rows.append(markdown_table(summary, label))
-        if cfg.evaluation.video and trajectories:
-            save_episode_strip(trajectories[0], out / f"episode_{label.split()[0].lower()}.png", logger=logger,
-                               tag=f"evaluation/{label}")
+    label = "DeformNet" if cfg.planner == "icem" else f"DeformNet ({cfg.planner})"
+    results, table = compare_methods(cfg, test_env, encoder, world_model, label, strips_dir=out, logger=logger)
     mark("evaluate", t0, accumulate=False)
-    header, sep = rows[0].splitlines()[:2]
-    table = "\n".join([header, sep, *[r.splitlines()[2] for r in rows]])
     write_results(out, results, table, {"seconds": timings, "peak_rss_mb": peak_rss_mb})
     print(f"\n{cfg.task.name} ({cfg.preset.name} preset), {cfg.evaluation.episodes} episodes on "
           f"{cfg.evaluation.goal_split} goals:\n{table}\n")

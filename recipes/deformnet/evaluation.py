@@ -9,9 +9,9 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from tqdm.auto import tqdm
 
-from deformnet_recipes.deformnet.deformnet_utils import ENV_METRICS
+from deformnet_recipes.deformnet.deformnet_utils import ENV_METRICS, make_policy, markdown_table, summarise
 
-__all__ = ["evaluate_policy", "save_episode_strip"]
+__all__ = ["compare_methods", "evaluate_checkpoint", "evaluate_policy", "save_episode_strip", "save_model_figures"]
 
 
 @torch.no_grad()
@@ -38,6 +38,31 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
         views = torch.cat([td["rgb"][:1], td["next", "rgb"]], dim=0).numpy()
         trajectories.append({"views": views, "goal": td["goal_rgb"][0].numpy(), "metrics": row})
     return results, trajectories
+
+
+def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: Path | None = None, logger=None):
+    """Evaluate the configured planner (as ``label``) and, if ``evaluation.compare_random``, a random policy
+    on the same goals and seeds.
+
+    Returns:
+        ``(results, table)``: per method its summary and episodes, and one Markdown table of all rows.
+        With ``strips_dir`` and ``evaluation.video``, each method's first episode is saved as PNG + GIF.
+    """
+    methods = {label: make_policy(cfg, encoder, world_model, env)}
+    if cfg.evaluation.compare_random and cfg.planner != "random":
+        methods["Random"] = None
+    results, rows = {}, []
+    for name, policy in methods.items():
+        episodes, trajectories = evaluate_policy(env, policy, cfg.evaluation.episodes, cfg.env.max_steps,
+                                                 seed=cfg.seed + 1000, desc=f"evaluate ({name})")
+        summary = summarise(episodes, cfg.task.metrics, cfg.task.table_scale)
+        results[name] = {"summary": summary, "episodes": episodes}
+        rows.append(markdown_table(summary, name))
+        if strips_dir is not None and cfg.evaluation.video and trajectories:
+            save_episode_strip(trajectories[0], strips_dir / f"episode_{name.split()[0].lower()}.png",
+                               logger=logger, tag=f"evaluation/{name}")
+    table = "\n".join([*rows[0].splitlines()[:2], *[r.splitlines()[2] for r in rows]])
+    return results, table
 
 
 def save_episode_strip(trajectory: dict, path: Path, *, logger=None, tag: str = "episode") -> Path:
@@ -94,11 +119,8 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
 
     from deformnet_recipes.deformnet.deformnet_utils import (
         make_env,
-        make_policy,
         make_representation,
         make_world_model,
-        markdown_table,
-        summarise,
         validate_config,
         write_results,
     )
@@ -121,18 +143,8 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
     encoder.load_state_dict(state["encoder"])
     world_model.load_state_dict(state["world_model"])
     encoder.eval(), world_model.eval()
-    methods = {f"DeformNet ({cfg.planner})": make_policy(cfg, encoder, world_model, env)}
-    if cfg.evaluation.compare_random and cfg.planner != "random":
-        methods["Random"] = None
+    results, table = compare_methods(cfg, env, encoder, world_model, f"DeformNet ({cfg.planner})")
     out = Path(checkpoint).parent / "evaluate"
-    results, rows = {}, []
-    for label, policy in methods.items():
-        episodes, _ = evaluate_policy(env, policy, cfg.evaluation.episodes, cfg.env.max_steps,
-                                      seed=cfg.seed + 1000, desc=f"evaluate ({label})")
-        summary = summarise(episodes, cfg.task.metrics, cfg.task.table_scale)
-        results[label] = {"summary": summary, "episodes": episodes}
-        rows.append(markdown_table(summary, label))
-    table = "\n".join([*rows[0].splitlines()[:2], *[r.splitlines()[2] for r in rows]])
     write_results(out, results, table, {})
     print(table)
     return results
