@@ -29,6 +29,9 @@ ACTIONS = {
     "Pinch": [0.0, 0.0, -1.0, 0.3, -0.5],
     "Poke": [0.2, -0.1],
     "Write": [-0.5, 0.0, 0.5, 0.0],
+    "Push": [-1.0, 0.0, -0.25, 0.0],
+    "Pile": [0.875, 0.0, 0.0],
+    "Transport": [-0.944, 0.0, 0.0, 0.0],
 }
 
 
@@ -77,12 +80,12 @@ def bench(task: str, preset: str, repeats: int) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="+", default=["cpu"])
-    parser.add_argument("--tasks", nargs="+", default=["Pinch", "Poke", "Write"])
+    parser.add_argument("--tasks", nargs="+", default=list(ACTIONS))
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (Genesis gs.cpu)")
     header = (
-        f"{'task':6} {'preset':6} {'P':>5} {'views':>9} {'substeps':>8} {'primitive':>10} {'ms/sub':>7} "
+        f"{'task':9} {'preset':6} {'P':>5} {'views':>9} {'substeps':>8} {'primitive':>10} {'ms/sub':>7} "
         f"{'render':>8} {'metrics':>8} {'step':>8} {'bare':>8} {'prim/bare':>9}"
     )
     print(header)
@@ -90,7 +93,7 @@ def main() -> None:
         for task in args.tasks:
             r = bench(task, preset, args.repeats)
             print(
-                f"{task:6} {preset:6} {r['particles']:5d} {r['views']:>3}x{r['res']:<3}px {r['substeps']:8d} "
+                f"{task:9} {preset:6} {r['particles']:5d} {r['views']:>3}x{r['res']:<3}px {r['substeps']:8d} "
                 f"{r['primitive']:8.0f}ms {r['primitive'] / max(r['substeps'], 1):7.1f} {r['render']:6.0f}ms "
                 f"{r['metrics']:6.0f}ms {r['step']:6.0f}ms {r['bare']:6.0f}ms {r['primitive'] / r['bare']:9.2f}",
                 flush=True,

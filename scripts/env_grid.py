@@ -25,7 +25,7 @@ def main() -> None:
     parser.add_argument("--resolution", type=int, default=96)
     parser.add_argument("--views", type=int, default=4)
     parser.add_argument("--goal-view", type=int, default=1, help="camera index the goals are shown from")
-    parser.add_argument("--tasks", nargs="+", default=["Pinch", "Poke", "Write"])
+    parser.add_argument("--tasks", nargs="+", default=["Pinch", "Poke", "Write", "Push", "Pile", "Transport"])
     args = parser.parse_args()
 
     rows = []

@@ -1,7 +1,8 @@
 """DeformNet task suite: goal-conditioned deformable manipulation as gymnasium envs on simulator backends.
 
-Importing the package registers ``DeformNet/Pinch-v0``, ``DeformNet/Poke-v0`` and ``DeformNet/Write-v0``
-(Genesis MPM, ``gs.cpu`` by default). Keyword arguments of ``gymnasium.make`` go to
+Importing the package registers ``DeformNet/Pinch-v0``, ``DeformNet/Poke-v0``, ``DeformNet/Write-v0``,
+``DeformNet/Push-v0``, ``DeformNet/Pile-v0`` and ``DeformNet/Transport-v0`` (Genesis: MPM plasticine and
+sand, PBD cloth; ``gs.cpu`` by default). Keyword arguments of ``gymnasium.make`` go to
 :class:`deformnet_envs.env.DeformableEnv` (``preset``, ``num_views``, ``resolution``,
 ``randomize_lighting``, ``goal_split``, ``max_steps``, ``device``).
 
@@ -15,7 +16,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-__all__ = ["TASKS", "make_pinch", "make_poke", "make_write"]
+__all__ = ["TASKS", "make_pile", "make_pinch", "make_poke", "make_push", "make_transport", "make_write"]
 
 
 def _factory(task_path: str):
@@ -33,8 +34,14 @@ def _factory(task_path: str):
 make_pinch = _factory("deformnet_envs.tasks.pinch:PinchTask")
 make_poke = _factory("deformnet_envs.tasks.poke:PokeTask")
 make_write = _factory("deformnet_envs.tasks.write:WriteTask")
+make_push = _factory("deformnet_envs.tasks.push:PushTask")
+make_pile = _factory("deformnet_envs.tasks.pile:PileTask")
+make_transport = _factory("deformnet_envs.tasks.transport:TransportTask")
 
-TASKS = {"Pinch": make_pinch, "Poke": make_poke, "Write": make_write}
+TASKS = {
+    "Pinch": make_pinch, "Poke": make_poke, "Write": make_write,
+    "Push": make_push, "Pile": make_pile, "Transport": make_transport,
+}
 
 for _name, _make in TASKS.items():
     if f"DeformNet/{_name}-v0" not in gym.registry:

@@ -6,8 +6,9 @@ contract: ``rgb (V, H, W, 3) uint8``, ``depth (V, H, W, 1)`` metres, ``intrinsic
 ``extrinsics (V, 4, 4)`` camera-to-world (OpenCV), ``particles (P, 3)`` (privileged, for metrics), and
 the goal's twins ``goal_rgb``, ``goal_depth``, ``goal_particles``.
 
-Reward = -cost: the Chamfer distance in metres (Pinch, Poke) or ``1 - SIoU`` (Write), from
-``deformnet_rl.metrics``; ``info`` carries every metric. An unstable step (NaN or exploding particles)
+Reward = -cost: the Chamfer distance in metres (Pinch, Poke, Push, Pile), ``1 - SIoU`` (Write) or the
+D2CD to the goal's target region in metres (Transport), from ``deformnet_rl.metrics``; ``info`` carries
+every metric. An unstable step (NaN or exploding particles)
 is undone and ends the episode with ``truncated=True`` and ``info["unstable"] = True``.
 """
 from __future__ import annotations
@@ -282,11 +283,12 @@ class DeformableEnv(gym.Env):
             "chamfer_distance": float(chamfer_distance(x, y)),
             "earth_movers_distance": float(earth_movers_distance(x[self._emd_index], y[self._emd_index])),
             "soft_iou": float(soft_iou(x, y, self._siou_bounds, self._siou_resolution)),
-            "d2cd": float(d2cd(x, y)),
+            # Region tasks: D2CD to the goal's target region; otherwise to the goal's particles.
+            "d2cd": float(d2cd(x, self.task.goal_region(self.goal.name) if self.task.metric == "d2cd" else y)),
         }
-        if self.task.metric == "chamfer_distance":
-            m["cost"] = m["chamfer_distance"]
-            m["success"] = m["chamfer_distance"] < self.task.success_threshold
+        if self.task.metric in ("chamfer_distance", "d2cd"):
+            m["cost"] = m[self.task.metric]
+            m["success"] = m[self.task.metric] < self.task.success_threshold
         else:
             m["cost"] = 1.0 - m["soft_iou"]
             m["soft_iou_goal_self"] = self._goal_self_iou[self.goal.name]

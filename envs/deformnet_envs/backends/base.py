@@ -1,9 +1,10 @@
 """The simulator interface every deformable task is written against.
 
 A task never calls a simulator directly: it describes its scene with the dataclasses below
-(:class:`SceneSpec`: one elasto-plastic body, rigid box tools, cameras, lights) and runs its primitives
-through :class:`SimBackend` (teleport a tool while it is free, move tools in straight lines at a speed,
-read particles, render views, save and restore the exact state). A second simulator is added by
+(:class:`SceneSpec`: one deformable body, an MPM box of plasticine or sand or a PBD cloth; rigid box
+tools; cameras; lights) and runs its primitives through :class:`SimBackend` (teleport a tool while it
+is free, move tools in straight lines at a speed, read particles, render views, save and restore the
+exact state). A second simulator is added by
 implementing :class:`SimBackend`; tasks and ``deformnet_rl`` stay untouched.
 
 Conventions (the same as ``deformnet_rl.cameras``): metres, seconds, radians, world z up, the floor is the
@@ -18,12 +19,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CameraSpec", "LightSpec", "MaterialSpec", "SceneSpec", "SimBackend", "ToolSpec"]
+__all__ = ["CameraSpec", "ClothSpec", "LightSpec", "MaterialSpec", "SceneSpec", "SimBackend", "ToolSpec"]
+
+MATERIAL_KINDS = ("elastoplastic", "sand")
 
 
 @dataclass(frozen=True)
 class MaterialSpec:
-    """An elasto-plastic (plasticine / clay) box resting on the floor.
+    """A box of continuum material resting on the floor: elasto-plastic (plasticine, clay) or sand (grains).
 
     Attributes:
         size: ``(3,)`` edge lengths, metres.
@@ -32,8 +35,10 @@ class MaterialSpec:
         poisson_ratio: nu.
         density: kg/m^3.
         yield_stress: von Mises yield stress, Pa; beyond ``yield_stress / (2 mu)`` strain the body
-            deforms plastically, which is what makes it keep the shape a tool leaves.
+            deforms plastically, which is what makes it keep the shape a tool leaves (elasto-plastic only).
         color: RGBA in ``[0, 1]``.
+        kind: ``"elastoplastic"`` or ``"sand"`` (Drucker-Prager granular plasticity).
+        friction_angle: sand's internal friction angle, degrees (sets its angle of repose; sand only).
     """
 
     size: tuple[float, float, float]
@@ -43,6 +48,47 @@ class MaterialSpec:
     density: float = 1000.0
     yield_stress: float = 1.7e3
     color: tuple[float, float, float, float] = (0.85, 0.55, 0.35, 1.0)
+    kind: str = "elastoplastic"
+    friction_angle: float = 40.0
+
+    def __post_init__(self):
+        if self.kind not in MATERIAL_KINDS:
+            raise ValueError(f"MaterialSpec.kind: expected one of {MATERIAL_KINDS}, got {self.kind!r}")
+
+
+@dataclass(frozen=True)
+class ClothSpec:
+    """A square cloth (towel) lying flat on the floor, simulated as a particle-based (PBD) triangle mesh.
+
+    Its particles are the mesh vertices: a regular ``resolution x resolution`` grid.
+
+    Attributes:
+        size: edge length, metres.
+        resolution: vertices per edge (``resolution ** 2`` particles).
+        center_xy: ``(2,)`` centre on the floor, metres.
+        density: kg/m^2.
+        stretch_compliance: m/N (0 = inextensible).
+        bending_compliance: rad/N (larger folds and wrinkles more easily).
+        floor_grip: fraction of their horizontal velocity that cloth particles touching the floor lose
+            per control step, in ``[0, 1]`` (1 = they stick unless pulled or pushed). Stands in for table
+            friction, which the PBD floor does not have.
+        color: RGBA in ``[0, 1]``.
+    """
+
+    size: float
+    resolution: int = 32
+    center_xy: tuple[float, float] = (0.0, 0.0)
+    density: float = 0.3
+    stretch_compliance: float = 1.0e-7
+    bending_compliance: float = 1.0e-4
+    floor_grip: float = 1.0
+    color: tuple[float, float, float, float] = (0.85, 0.3, 0.3, 1.0)
+
+    def __post_init__(self):
+        if self.size <= 0 or int(self.resolution) < 2:
+            raise ValueError(f"ClothSpec: expected size > 0 and resolution >= 2, got {self.size}, {self.resolution}")
+        if not 0.0 <= self.floor_grip <= 1.0:
+            raise ValueError(f"ClothSpec.floor_grip: expected a value in [0, 1], got {self.floor_grip}")
 
 
 @dataclass(frozen=True)
@@ -102,7 +148,7 @@ class SceneSpec:
     """Everything a backend needs to build one task's scene.
 
     Attributes:
-        material: the deformable body.
+        material: the deformable body: a :class:`MaterialSpec` box (MPM) or a :class:`ClothSpec` (PBD).
         tools: the rigid tools, parked out of the workspace after the build.
         cameras: the views, in observation order.
         lights: the default lights (lighting randomisation replaces them per episode).
@@ -118,7 +164,7 @@ class SceneSpec:
             instead of sliding it across the table.
     """
 
-    material: MaterialSpec
+    material: MaterialSpec | ClothSpec
     tools: tuple[ToolSpec, ...]
     cameras: tuple[CameraSpec, ...]
     lights: tuple[LightSpec, ...] = (LightSpec(),)
@@ -179,6 +225,26 @@ class SimBackend(abc.ABC):
         Returns:
             The number of substeps simulated.
         """
+
+    @abc.abstractmethod
+    def wait(self, duration: float) -> int:
+        """Simulate ``duration`` seconds (rounded up to whole control steps) with the tools held still.
+
+        Returns:
+            The number of substeps simulated.
+        """
+
+    def settle(self, max_duration: float, speed: float, check_every: float = 0.01) -> int:
+        """Wait until every particle is slower than ``speed`` m/s, at most ``max_duration`` seconds.
+
+        Returns:
+            The number of substeps simulated.
+        """
+        substeps, waited = 0, 0.0
+        while waited < max_duration and float(np.linalg.norm(self.particle_velocities(), axis=1).max()) >= speed:
+            substeps += self.wait(check_every)
+            waited += check_every
+        return substeps
 
     @abc.abstractmethod
     def park_tools(self) -> None:

@@ -10,7 +10,14 @@ Measured choices (see the project's design notes):
   so the bounds are padded by 3 cells to put the floor at ``z = 0``;
 * Genesis's camera ``transform`` is camera-to-world with OpenGL axes (y up, z backward) and its
   intrinsics put the principal point at ``W / 2`` in a pixel-edge convention; both are converted here to
-  the OpenCV, integer-pixel-centre convention of ``deformnet_rl.cameras``.
+  the OpenCV, integer-pixel-centre convention of ``deformnet_rl.cameras``;
+* sand is MPM ``Sand`` (Drucker-Prager) sampled with ``"pbs"`` like the plasticine (its default,
+  ``"random"``, would draw a different body in each scene built in a process);
+* a towel is PBD cloth: a thin elastic MPM sheet barely responds to a stick, PBD cloth slides and folds.
+  Genesis's PBD floor and its rigid-PBD contact are both frictionless, so a pushed towel would glide on
+  like on ice; :class:`~deformnet_envs.backends.base.ClothSpec` ``floor_grip`` removes the horizontal
+  velocity of the cloth particles lying on the floor after every control step (a sticking-friction
+  stand-in that Genesis does not offer for PBD).
 """
 from __future__ import annotations
 
@@ -19,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from deformnet_envs.backends.base import LightSpec, SceneSpec, SimBackend
+from deformnet_envs.backends.base import ClothSpec, LightSpec, MaterialSpec, SceneSpec, SimBackend
 
 __all__ = ["GenesisBackend", "genesis_available"]
 
@@ -36,6 +43,34 @@ def genesis_available() -> tuple[bool, str]:
     except Exception as err:  # noqa: BLE001 - the reason is reported to the caller
         return False, f"import genesis failed: {type(err).__name__}: {err}"
     return True, ""
+
+
+def _grid_mesh(resolution: int):
+    """Path of a unit square ``resolution x resolution`` vertex grid mesh in the xy plane (an .obj file).
+
+    Written once into the goal cache folder; Genesis builds cloth from mesh files only.
+    """
+    from deformnet_envs.goals import cache_root
+
+    path = cache_root() / "meshes" / f"grid_{int(resolution)}.obj"
+    if not path.exists():
+        import os
+        import tempfile
+
+        n = int(resolution)
+        u = np.linspace(-0.5, 0.5, n)
+        xs, ys = np.meshgrid(u, u, indexing="ij")
+        lines = [f"v {x:.8f} {y:.8f} 0.0" for x, y in zip(xs.ravel(), ys.ravel(), strict=True)]
+        for i in range(n - 1):
+            for j in range(n - 1):
+                a, b, c, d = i * n + j + 1, (i + 1) * n + j + 1, (i + 1) * n + j + 2, i * n + j + 2
+                lines += [f"f {a} {b} {c}", f"f {a} {c} {d}"]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".obj.tmp")
+        with os.fdopen(fd, "w") as f:
+            f.write("\n".join(lines) + "\n")
+        os.replace(tmp, path)
+    return path
 
 
 def _init_genesis(device: str) -> Any:
@@ -96,18 +131,33 @@ class GenesisBackend(SimBackend):
         # The floor must be exactly z = 0: only 3 cells below it (Genesis puts its wall there).
         lower[2] = -_WALL_CELLS * spec.cell_size
         self._lower, self._upper = lower, upper
+        cloth = isinstance(spec.material, ClothSpec)
+        if not cloth and not isinstance(spec.material, MaterialSpec):
+            raise TypeError(f"spec.material: expected a MaterialSpec or a ClothSpec, got {type(spec.material).__name__}")
+        self._cloth = spec.material if cloth else None
+        solver_options = {}
+        if cloth:
+            spacing = spec.material.size / (spec.material.resolution - 1)
+            solver_options["pbd_options"] = gs.options.PBDOptions(
+                # Tight bounds keep the PBD spatial hash small (its cost grows with the bounded volume).
+                lower_bound=tuple(spec.domain_lower),
+                upper_bound=tuple(spec.domain_upper),
+                particle_size=spacing,
+            )
+        else:
+            solver_options["mpm_options"] = gs.options.MPMOptions(
+                lower_bound=tuple(lower),
+                upper_bound=tuple(upper),
+                grid_density=1.0 / spec.cell_size,
+                particle_size=spec.particle_size,
+            )
         scene = gs.Scene(
             sim_options=gs.options.SimOptions(
                 dt=spec.substep_dt * spec.substeps_per_control,
                 substeps=spec.substeps_per_control,
                 gravity=tuple(spec.gravity),
             ),
-            mpm_options=gs.options.MPMOptions(
-                lower_bound=tuple(lower),
-                upper_bound=tuple(upper),
-                grid_density=1.0 / spec.cell_size,
-                particle_size=spec.particle_size,
-            ),
+            **solver_options,
             # Tools are velocity-driven: no gravity, no rigid-rigid contacts (fingers may pass each other).
             rigid_options=gs.options.RigidOptions(gravity=(0.0, 0.0, 0.0), enable_collision=False),
             vis_options=gs.options.VisOptions(
@@ -124,15 +174,7 @@ class GenesisBackend(SimBackend):
             material=gs.materials.Rigid(needs_coup=True, coup_friction=spec.floor_friction, coup_softness=5e-4),
             surface=gs.surfaces.Default(color=(0.55, 0.6, 0.65, 1.0)),
         )
-        m = spec.material
-        self._body = scene.add_entity(
-            material=gs.materials.MPM.ElastoPlastic(
-                E=m.youngs_modulus, nu=m.poisson_ratio, rho=m.density, von_mises_yield_stress=m.yield_stress
-            ),
-            morph=gs.morphs.Box(pos=(m.center_xy[0], m.center_xy[1], m.size[2] / 2), size=tuple(m.size)),
-            # Particles drawn as small spheres; the default skins the box's 8-vertex mesh and hides dents.
-            surface=gs.surfaces.Default(color=tuple(m.color), vis_mode="particle"),
-        )
+        self._body = self._add_body(scene, spec.material)
         self._tools = {}
         for k, tool in enumerate(spec.tools):
             self._tools[tool.name] = scene.add_entity(
@@ -152,10 +194,43 @@ class GenesisBackend(SimBackend):
         scene.build()
         self._scene = scene
         self._num_particles = int(self._body.get_particles_pos().shape[0])
+        if cloth:
+            # A particle lies on the floor within one particle diameter of it.
+            self._cloth_contact_height = 1.5 * spec.material.size / (spec.material.resolution - 1)
         self._light_nodes = self._find_light_nodes()
         self._intrinsics, self._extrinsics = self._camera_matrices()
 
     # -- construction helpers -------------------------------------------------------------------------
+    def _add_body(self, scene, m):
+        gs = self._gs
+        if isinstance(m, ClothSpec):
+            return scene.add_entity(
+                material=gs.materials.PBD.Cloth(
+                    rho=m.density, stretch_compliance=m.stretch_compliance, bending_compliance=m.bending_compliance
+                ),
+                morph=gs.morphs.Mesh(
+                    file=str(_grid_mesh(m.resolution)),
+                    scale=m.size,
+                    # Half a particle above the floor, where PBD's floor would put it anyway.
+                    pos=(m.center_xy[0], m.center_xy[1], 0.5 * m.size / (m.resolution - 1)),
+                ),
+                surface=gs.surfaces.Default(color=tuple(m.color), vis_mode="visual"),
+            )
+        if m.kind == "sand":
+            material = gs.materials.MPM.Sand(
+                E=m.youngs_modulus, nu=m.poisson_ratio, rho=m.density, friction_angle=m.friction_angle, sampler="pbs"
+            )
+        else:
+            material = gs.materials.MPM.ElastoPlastic(
+                E=m.youngs_modulus, nu=m.poisson_ratio, rho=m.density, von_mises_yield_stress=m.yield_stress
+            )
+        return scene.add_entity(
+            material=material,
+            morph=gs.morphs.Box(pos=(m.center_xy[0], m.center_xy[1], m.size[2] / 2), size=tuple(m.size)),
+            # Particles drawn as small spheres; the default skins the box's 8-vertex mesh and hides dents.
+            surface=gs.surfaces.Default(color=tuple(m.color), vis_mode="particle"),
+        )
+
     def _gs_light(self, light: LightSpec):
         return self._gs.options.vis.DirectionalLight(
             dir=tuple(light.direction), color=tuple(light.color), intensity=float(light.intensity)
@@ -226,10 +301,35 @@ class GenesisBackend(SimBackend):
                 self._tools[name].set_dofs_velocity(v)
             # No visualizer sync per step: render() forces one, and only the final state is viewed.
             self._scene.step(update_visualizer=False, refresh_visualizer=False)
+            if self._cloth is not None and self._cloth.floor_grip > 0:
+                self._grip_floor()
         for name, d in disp.items():
             # Remove the drift of integrating velocity in float32 so the next segment starts exactly.
             self._tools[name].set_pos(starts[name] + d, zero_velocity=True)
         return steps * self.spec.substeps_per_control
+
+    def wait(self, duration: float) -> int:
+        if duration < 0:
+            raise ValueError(f"duration: expected >= 0 s, got {duration}")
+        steps = math.ceil(duration / self.control_dt - 1e-9)
+        held = {name: tool.get_pos().cpu().numpy().astype(np.float64) for name, tool in self._tools.items()}
+        for _ in range(steps):
+            for tool in self._tools.values():
+                tool.set_dofs_velocity(np.zeros(6))
+            self._scene.step(update_visualizer=False, refresh_visualizer=False)
+            if self._cloth is not None and self._cloth.floor_grip > 0:
+                self._grip_floor()
+        for name, pos in held.items():
+            self._tools[name].set_pos(pos, zero_velocity=True)
+        return steps * self.spec.substeps_per_control
+
+    def _grip_floor(self) -> None:
+        """Take away the horizontal velocity of cloth particles on the floor (``ClothSpec.floor_grip``)."""
+        pos = self._body.get_particles_pos()
+        vel = self._body.get_particles_vel()
+        on_floor = pos[:, 2] < self._cloth_contact_height
+        vel[on_floor, :2] *= 1.0 - self._cloth.floor_grip
+        self._body.set_particles_vel(vel)
 
     def park_tools(self) -> None:
         for k, name in enumerate(self._tools):

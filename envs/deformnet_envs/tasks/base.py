@@ -22,6 +22,7 @@ class Preset:
         particle_size: particle spacing, metres (sets the particle count).
         cell_size: MPM grid cell, metres (tools are >= 4 cells thick).
         substep_dt: simulation substep, seconds (stable at 5e-4 s for E = 5e4 Pa on 5 mm cells).
+        cloth_resolution: vertices per edge of a towel (its particle count is the square).
     """
 
     num_views: int
@@ -29,13 +30,14 @@ class Preset:
     particle_size: float
     cell_size: float = 0.005
     substep_dt: float = 5.0e-4
+    cloth_resolution: int = 31
 
 
 PRESETS: dict[str, Preset] = {
     # This machine (2 CPU cores): 4 views of 64x64, a few thousand particles.
     "cpu": Preset(num_views=4, resolution=64, particle_size=0.0035),
     # The paper's observation sizes (Sec. IV-B: 8 views, 256x256 RGB-D) with finer particles; for a GPU.
-    "paper": Preset(num_views=8, resolution=256, particle_size=0.0025),
+    "paper": Preset(num_views=8, resolution=256, particle_size=0.0025, cloth_resolution=49),
 }
 
 
@@ -59,8 +61,9 @@ class DeformableTask(abc.ABC):
     Attributes:
         name: task name (``"pinch"``).
         action_names: names of the normalised action's entries, in order.
-        metric: ``"chamfer_distance"`` (cost = CD, metres) or ``"soft_iou"`` (cost = 1 - SIoU).
-        success_threshold: success when CD < threshold (metres), or, for SIoU, when
+        metric: ``"chamfer_distance"`` (cost = CD, metres), ``"soft_iou"`` (cost = 1 - SIoU) or ``"d2cd"``
+            (cost = D2CD to the goal's target region, metres; see :meth:`goal_region`).
+        success_threshold: success when CD (or D2CD) < threshold (metres), or, for SIoU, when
             ``SIoU(particles, goal) >= threshold * SIoU(goal, goal)`` (a set's SIoU with itself is < 1).
         max_steps: primitives per episode before truncation.
         test_goals: names of the goals held out of training (the rest are training goals).
@@ -75,10 +78,11 @@ class DeformableTask(abc.ABC):
     camera_elevation_deg: float = 40.0  # ring elevation; top-down-ish for surface tasks shows the marks
     camera_radius: float = 0.32
     version: int = 1  # bump when the scene or a script changes meaning; part of the goal cache key
+    default_motion: ToolMotion = ToolMotion()
 
     def __init__(self, preset: Preset, motion: ToolMotion | None = None):
         self.preset = preset
-        self.motion = motion or ToolMotion()
+        self.motion = motion or self.default_motion
 
     @property
     def action_dim(self) -> int:
@@ -99,6 +103,14 @@ class DeformableTask(abc.ABC):
     @abc.abstractmethod
     def goal_scripts(self) -> dict[str, list[list[float]]]:
         """``{goal name: [normalised action, ...]}`` scripted from the initial state."""
+
+    def goal_region(self, name: str):
+        """Signed distance function of goal ``name``'s target region (``metric = "d2cd"`` tasks only).
+
+        Returns a callable mapping a float64 tensor ``(..., N, 3)`` to signed distances ``(..., N)``,
+        metres, negative inside (:func:`deformnet_rl.metrics.d2cd`'s ``target``).
+        """
+        raise NotImplementedError(f"task {self.name!r} has no target regions (metric {self.metric!r})")
 
     def soft_iou_grid(self, spec: SceneSpec) -> tuple[tuple[tuple[float, ...], tuple[float, ...]], int]:
         """``((lo, hi), resolution)`` of the SIoU occupancy grid (default: the whole domain, 32 cells)."""
