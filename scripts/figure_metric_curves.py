@@ -40,7 +40,7 @@ def main() -> None:
     cols = 4
     rows = math.ceil(len(curves) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False)
-    for ax, (name, data) in zip(axes.flat, curves.items()):
+    for ax, (name, data) in zip(axes.flat, curves.items(), strict=False):
         ax.plot(data[:, 0], data[:, 1], marker="o", ms=2)
         ax.set_title(name, fontsize=8)
         ax.set_xlabel("update", fontsize=7)
