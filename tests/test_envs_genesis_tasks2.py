@@ -183,6 +183,7 @@ def test_torchrl_rollout_with_my_own_actions_and_check_env_specs(task, request):
     env = request.getfixturevalue(f"{task}_gym")
     check_env_specs(env, seed=0)
     td = env.reset()
+    start = td["particles"].clone()
     dim = env.action_spec.shape[-1]
     actions = [np.linspace(-0.8, 0.8, dim), -np.linspace(-0.6, 0.6, dim)]
     for a in actions:
@@ -190,6 +191,9 @@ def test_torchrl_rollout_with_my_own_actions_and_check_env_specs(task, request):
         td = env.step(td)["next"]
         assert torch.isfinite(td["particles"]).all() and td["rgb"].dtype == torch.uint8
         assert td["reward"].shape == (1,) and float(td["reward"]) <= 0.0
+    assert (td["particles"] - start).abs().max() > 1e-3  # the actions changed the body
+    # reset restores the initial state exactly, whatever ran before.
+    torch.testing.assert_close(env.reset()["particles"], start, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("task", ["push", "pile", "transport"])

@@ -71,7 +71,7 @@ class TransportTask(DeformableTask):
     max_steps = 4
     test_goals = ("up_right", "down")
     camera_elevation_deg = 60.0
-    camera_radius = 0.4
+    camera_radius = 0.5  # the regions reach 9.5 cm from the centre: keep them whole in every view
     default_motion = GRAIN_MOTION
 
     def scene_spec(self, cameras) -> SceneSpec:
