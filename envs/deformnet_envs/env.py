@@ -8,8 +8,8 @@ the goal's twins ``goal_rgb``, ``goal_depth``, ``goal_particles``.
 
 Reward = -cost: the Chamfer distance in metres (Pinch, Poke, Push, Pile), ``1 - SIoU`` (Write) or the
 D2CD to the goal's target region in metres (Transport), from ``deformnet_rl.metrics``; ``info`` carries
-every metric. An unstable step (NaN or exploding particles)
-is undone and ends the episode with ``truncated=True`` and ``info["unstable"] = True``.
+every metric. An unstable step (NaN or exploding particles) is undone and ends the episode with
+``truncated=True`` and ``info["unstable"] = True``.
 """
 from __future__ import annotations
 

@@ -84,6 +84,11 @@ class ClothSpec:
     floor_grip: float = 1.0
     color: tuple[float, float, float, float] = (0.85, 0.3, 0.3, 1.0)
 
+    @property
+    def spacing(self) -> float:
+        """Rest distance between neighbouring vertices, metres."""
+        return self.size / (self.resolution - 1)
+
     def __post_init__(self):
         if self.size <= 0 or int(self.resolution) < 2:
             raise ValueError(f"ClothSpec: expected size > 0 and resolution >= 2, got {self.size}, {self.resolution}")

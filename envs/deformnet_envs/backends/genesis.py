@@ -137,12 +137,11 @@ class GenesisBackend(SimBackend):
         self._cloth = spec.material if cloth else None
         solver_options = {}
         if cloth:
-            spacing = spec.material.size / (spec.material.resolution - 1)
             solver_options["pbd_options"] = gs.options.PBDOptions(
                 # Tight bounds keep the PBD spatial hash small (its cost grows with the bounded volume).
                 lower_bound=tuple(spec.domain_lower),
                 upper_bound=tuple(spec.domain_upper),
-                particle_size=spacing,
+                particle_size=spec.material.spacing,
             )
         else:
             solver_options["mpm_options"] = gs.options.MPMOptions(
@@ -194,9 +193,6 @@ class GenesisBackend(SimBackend):
         scene.build()
         self._scene = scene
         self._num_particles = int(self._body.get_particles_pos().shape[0])
-        if cloth:
-            # A particle lies on the floor within one particle diameter of it.
-            self._cloth_contact_height = 1.5 * spec.material.size / (spec.material.resolution - 1)
         self._light_nodes = self._find_light_nodes()
         self._intrinsics, self._extrinsics = self._camera_matrices()
 
@@ -212,7 +208,7 @@ class GenesisBackend(SimBackend):
                     file=str(_grid_mesh(m.resolution)),
                     scale=m.size,
                     # Half a particle above the floor, where PBD's floor would put it anyway.
-                    pos=(m.center_xy[0], m.center_xy[1], 0.5 * m.size / (m.resolution - 1)),
+                    pos=(m.center_xy[0], m.center_xy[1], 0.5 * m.spacing),
                 ),
                 surface=gs.surfaces.Default(color=tuple(m.color), vis_mode="visual"),
             )
@@ -296,13 +292,7 @@ class GenesisBackend(SimBackend):
         starts = {name: self.tool_position(name) for name in disp}
         velocity = {name: np.concatenate([d / (steps * dt), np.zeros(3)]) for name, d in disp.items()}
         for _ in range(steps):
-            # Re-imposed every control step: the tools follow the prescribed motion whatever the contact.
-            for name, v in velocity.items():
-                self._tools[name].set_dofs_velocity(v)
-            # No visualizer sync per step: render() forces one, and only the final state is viewed.
-            self._scene.step(update_visualizer=False, refresh_visualizer=False)
-            if self._cloth is not None and self._cloth.floor_grip > 0:
-                self._grip_floor()
+            self._control_step(velocity)
         for name, d in disp.items():
             # Remove the drift of integrating velocity in float32 so the next segment starts exactly.
             self._tools[name].set_pos(starts[name] + d, zero_velocity=True)
@@ -312,22 +302,30 @@ class GenesisBackend(SimBackend):
         if duration < 0:
             raise ValueError(f"duration: expected >= 0 s, got {duration}")
         steps = math.ceil(duration / self.control_dt - 1e-9)
-        held = {name: tool.get_pos().cpu().numpy().astype(np.float64) for name, tool in self._tools.items()}
+        held = {name: self.tool_position(name) for name in self._tools}
+        still = {name: np.zeros(6) for name in self._tools}
         for _ in range(steps):
-            for tool in self._tools.values():
-                tool.set_dofs_velocity(np.zeros(6))
-            self._scene.step(update_visualizer=False, refresh_visualizer=False)
-            if self._cloth is not None and self._cloth.floor_grip > 0:
-                self._grip_floor()
+            self._control_step(still)
         for name, pos in held.items():
             self._tools[name].set_pos(pos, zero_velocity=True)
         return steps * self.spec.substeps_per_control
+
+    def _control_step(self, velocity: dict[str, np.ndarray]) -> None:
+        """One control step: impose the tools' ``(6,)`` velocities, simulate, grip the cloth on the floor."""
+        # Re-imposed every control step: the tools follow the prescribed motion whatever the contact.
+        for name, v in velocity.items():
+            self._tools[name].set_dofs_velocity(v)
+        # No visualizer sync per step: render() forces one, and only the final state is viewed.
+        self._scene.step(update_visualizer=False, refresh_visualizer=False)
+        if self._cloth is not None and self._cloth.floor_grip > 0:
+            self._grip_floor()
 
     def _grip_floor(self) -> None:
         """Take away the horizontal velocity of cloth particles on the floor (``ClothSpec.floor_grip``)."""
         pos = self._body.get_particles_pos()
         vel = self._body.get_particles_vel()
-        on_floor = pos[:, 2] < self._cloth_contact_height
+        # A particle lies on the floor within 1.5 rest spacings of it.
+        on_floor = pos[:, 2] < 1.5 * self._cloth.spacing
         vel[on_floor, :2] *= 1.0 - self._cloth.floor_grip
         self._body.set_particles_vel(vel)
 

@@ -5,10 +5,10 @@ import math
 
 import numpy as np
 
-from deformnet_envs.backends.base import MaterialSpec, SimBackend, ToolSpec
-from deformnet_envs.tasks.base import ToolMotion, frame_xy, top_under_footprint
+from deformnet_envs.backends.base import MaterialSpec, SceneSpec, SimBackend, ToolSpec
+from deformnet_envs.tasks.base import Preset, ToolMotion, frame_xy, top_under_footprint
 
-__all__ = ["BOARD", "BOARD_HEIGHT", "FLOOR_FRICTION", "GRAIN_MOTION", "board_tool", "sand", "sweep_board"]
+__all__ = ["BOARD", "BOARD_HEIGHT", "FLOOR_FRICTION", "GRAIN_MOTION", "grain_scene", "sand", "sweep_board"]
 
 # Thickness (along the push), width, height: 4 x 16 x 8 cells of 5 mm (thinner tools leak grains).
 BOARD = (0.02, 0.08, 0.04)
@@ -39,8 +39,19 @@ def sand(size, center_xy=(0.0, 0.0)) -> MaterialSpec:
     )
 
 
-def board_tool() -> ToolSpec:
-    return ToolSpec("board", BOARD, color=(0.35, 0.3, 0.6, 1.0), friction=0.5)
+def grain_scene(preset: Preset, material: MaterialSpec, cameras) -> SceneSpec:
+    """The grain tasks' scene: ``material`` on a 20 x 20 cm table (6 cm of headroom) and the board."""
+    return SceneSpec(
+        material=material,
+        tools=(ToolSpec("board", BOARD, color=(0.35, 0.3, 0.6, 1.0), friction=0.5),),
+        cameras=tuple(cameras),
+        domain_lower=(-0.1, -0.1, 0.0),
+        domain_upper=(0.1, 0.1, 0.06),
+        cell_size=preset.cell_size,
+        particle_size=preset.particle_size,
+        substep_dt=preset.substep_dt,
+        floor_friction=FLOOR_FRICTION,
+    )
 
 
 def sweep_board(sim: SimBackend, start_xy, end_xy, yaw: float, motion: ToolMotion) -> int:

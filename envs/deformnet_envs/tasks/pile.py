@@ -18,10 +18,9 @@ import numpy as np
 from deformnet_envs.backends.base import SceneSpec, SimBackend
 from deformnet_envs.tasks.base import DeformableTask
 from deformnet_envs.tasks.grains import (
-    FLOOR_FRICTION,
     GRAIN_MOTION,
     along,
-    board_tool,
+    grain_scene,
     sand,
     sweep_board,
     yaw_towards,
@@ -47,17 +46,7 @@ class PileTask(DeformableTask):
     default_motion = GRAIN_MOTION
 
     def scene_spec(self, cameras) -> SceneSpec:
-        return SceneSpec(
-            material=sand(_LAYER),
-            tools=(board_tool(),),
-            cameras=tuple(cameras),
-            domain_lower=(-0.1, -0.1, 0.0),
-            domain_upper=(0.1, 0.1, 0.06),
-            cell_size=self.preset.cell_size,
-            particle_size=self.preset.particle_size,
-            substep_dt=self.preset.substep_dt,
-            floor_friction=FLOOR_FRICTION,
-        )
+        return grain_scene(self.preset, sand(_LAYER), cameras)
 
     def to_physical(self, action: np.ndarray) -> dict[str, float]:
         a = np.asarray(action, dtype=np.float64)

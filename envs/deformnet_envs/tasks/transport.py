@@ -19,9 +19,8 @@ import torch
 from deformnet_envs.backends.base import SceneSpec, SimBackend
 from deformnet_envs.tasks.base import DeformableTask
 from deformnet_envs.tasks.grains import (
-    FLOOR_FRICTION,
     GRAIN_MOTION,
-    board_tool,
+    grain_scene,
     sand,
     sweep_board,
     yaw_towards,
@@ -75,17 +74,7 @@ class TransportTask(DeformableTask):
     default_motion = GRAIN_MOTION
 
     def scene_spec(self, cameras) -> SceneSpec:
-        return SceneSpec(
-            material=sand(_HEAP, _HEAP_XY),
-            tools=(board_tool(),),
-            cameras=tuple(cameras),
-            domain_lower=(-0.1, -0.1, 0.0),
-            domain_upper=(0.1, 0.1, 0.06),
-            cell_size=self.preset.cell_size,
-            particle_size=self.preset.particle_size,
-            substep_dt=self.preset.substep_dt,
-            floor_friction=FLOOR_FRICTION,
-        )
+        return grain_scene(self.preset, sand(_HEAP, _HEAP_XY), cameras)
 
     def goal_region(self, name: str) -> DiscRegion:
         if name not in REGIONS:
