@@ -216,3 +216,13 @@ def test_every_goal_script_reaches_its_goal(task, request):
         for action in goal.script:
             _, _, _, _, info = env.step(action)
         assert info["chamfer_distance"] < 1e-4 and info["success"], (task, name, info)
+
+
+def test_backend_rejects_an_unknown_body_and_a_negative_wait(push):
+    from deformnet_envs.backends.base import SceneSpec
+    from deformnet_envs.backends.genesis import GenesisBackend
+
+    with pytest.raises(TypeError, match="spec.material: expected a MaterialSpec or a ClothSpec, got str"):
+        GenesisBackend(SceneSpec(material="clay", tools=(), cameras=push.scene.cameras))
+    with pytest.raises(ValueError, match="duration: expected >= 0 s"):
+        push.sim.wait(-0.1)
