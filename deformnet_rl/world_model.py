@@ -370,6 +370,12 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
         action_spec (TensorSpec): the real environment's action spec, shape ``(A,)``.
         fast_rollout (bool, optional): use the tensor loop in :meth:`rollout`.
             Defaults to ``True``.
+        objective (str, optional): ``"sum"``: the reward of a step is the reward head's prediction for the
+            state it reaches, so a planner maximises the summed rewards along the plan. ``"terminal"``: the
+            reward of a step is the *change* of the prediction, ``r^(s_{t+1}) - r^(s_t)``, so the summed
+            rewards telescope to the prediction for the final state minus a constant: any planner that
+            sums rewards (CEM, MPPI, iCEM) then optimises the cost of the final predicted state, the
+            paper's eq. (1). Defaults to ``"sum"``.
         device (torch.device, optional): defaults to ``"cpu"``.
 
     Examples:
@@ -398,7 +404,11 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
         *,
         fast_rollout: bool = True,
         device: torch.device | str = "cpu",
+        objective: str = "sum",
     ):
+        if objective not in ("sum", "terminal"):
+            raise ValueError(f"objective: expected 'sum' or 'terminal', got {objective!r}")
+        self.objective = objective
         if not isinstance(world_model, DeformNetWorldModel):
             raise TypeError(f"world_model: expected a DeformNetWorldModel, got {type(world_model).__name__}")
         if not isinstance(action_spec, TensorSpec):
@@ -444,7 +454,10 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
                        if value is None]
             raise ValueError(f"DeformNetLatentEnv.step: the tensordict has no {missing} entry; a step needs the "
                              "latent state, belief and the goal_embedding the reward head is conditioned on")
-        state, belief, reward = self.world_model.imagine_step(state, belief, action, goal)
+        next_state, next_belief, reward = self.world_model.imagine_step(state, belief, action, goal)
+        if self.objective == "terminal":
+            reward = reward - self.world_model.reward_predictor(belief, state, goal)
+        state, belief = next_state, next_belief
         done = torch.zeros(*shape, 1, dtype=torch.bool, device=reward.device)
         return TensorDict._new_unsafe(
             {"state": state, "belief": belief, "goal_embedding": goal, "reward": reward,
@@ -463,6 +476,9 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
             raise ValueError(f"DeformNetLatentEnv.step: action: expected shape {expected} (batch "
                              f"{tuple(shape)} + action spec {tuple(self.action_spec.shape)}), got "
                              f"{tuple(action.shape)}")
+        # a NaN action would flow silently into every predicted latent and reward (and a planner's
+        # ranking of candidates): reject it where it enters
+        check_finite(action, "DeformNetLatentEnv.step: action")
         return action
 
     # -------------------------------------------------------------- fast rollout
@@ -509,11 +525,15 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
         imagine_step = self.world_model.imagine_step
         new = TensorDict._new_unsafe
         steps = []
+        terminal = self.objective == "terminal"
+        previous_reward = self.world_model.reward_predictor(belief, state, goal) if terminal else None
         for _ in range(max_steps):
             step_td = new({"state": state, "belief": belief, "goal_embedding": goal}, batch_size=shape, device=device)
             step_td = policy(step_td)
             action = self._checked_action(step_td.get("action", None), shape)
             next_state, next_belief, reward = imagine_step(state, belief, action, goal)
+            if terminal:
+                reward, previous_reward = reward - previous_reward, reward
             flags = torch.zeros(4, *shape, 1, dtype=torch.bool, device=state.device)
             next_td = new({"state": next_state, "belief": next_belief, "goal_embedding": goal, "reward": reward,
                            "done": flags[0], "terminated": flags[1]}, batch_size=shape, device=device)

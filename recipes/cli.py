@@ -4,8 +4,9 @@
     deformnet-rl evaluate checkpoint=results/<run>/checkpoint.pt [evaluation.episodes=10 ...]
 
 ``train`` runs :mod:`deformnet_recipes.deformnet.deformnet` with hydra overrides; ``evaluate`` rebuilds the
-models of a checkpoint and runs the closed-loop evaluation again (the checkpoint's config, overridable).
-Unknown keys are errors in both.
+models of a checkpoint and runs the closed-loop evaluation again (the checkpoint's config, overridable;
+``task=<name>`` only checks that the checkpoint is of that task). Unknown keys are errors in both. The
+results table has a No-op row (each episode's start state) and the fraction of its cost each method removes.
 """
 from __future__ import annotations
 

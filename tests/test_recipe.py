@@ -48,17 +48,31 @@ def _cfg(tmp_path, extra=()):
 
 def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     results = deformnet.main(_cfg(tmp_path))
-    assert set(results) == {"DeformNet", "Random"}
+    assert list(results) == ["DeformNet", "No-op", "Random"]  # the method, its baseline, the others
     payload = json.loads((tmp_path / "metrics.json").read_text())
-    for method in ("DeformNet", "Random"):
+    assert list(payload["methods"]) == ["DeformNet", "No-op", "Random"]
+    for method in ("DeformNet", "No-op", "Random"):
         summary = payload["methods"][method]["summary"]
         assert summary["chamfer_distance"]["n"] == 2
         assert 0.0 < summary["chamfer_distance"]["mean"] < 10.0  # cm (x100), a 6 cm slab
         assert len(payload["methods"][method]["episodes"]) == 2
+    noop = payload["methods"]["No-op"]["episodes"]
+    for i, episode in enumerate(payload["methods"]["DeformNet"]["episodes"]):
+        # the No-op row of an episode is its start state, the same for every method of that seed
+        assert noop[i]["chamfer_distance"] == episode["start_chamfer_distance"]
+        assert noop[i]["steps"] == 0 and noop[i]["actions"] == []
+        assert abs(payload["methods"]["Random"]["episodes"][i]["start_soft_iou"] - episode["start_soft_iou"]) < 1e-6
+    for method in ("DeformNet", "Random"):
+        reduction = payload["methods"][method]["reduction"]
+        assert reduction["n"] == 2 and reduction["cost_metric"] == "chamfer_distance"
+        assert reduction["low"] <= reduction["mean"] <= reduction["high"]
+    assert payload["methods"]["No-op"]["reduction"]["mean"] == 0.0
     table = (tmp_path / "metrics.md").read_text()
     assert "| DeformNet |" in table and "| Random |" in table and "CD (x100)" in table
+    assert "| No-op |" in table and "removed of No-op cost (CD)" in table
+    assert "2 episodes, seed 1000" in table
     stages = {"collect_random", "representation", "dynamics", "collect_mpc", "evaluate"}
-    assert set(payload["stages"]["seconds"]) == stages and set(payload["stages"]["peak_rss_mb"]) == stages
+    assert set(payload["stages"]["seconds"]) == stages | {"diagnostics"} and set(payload["stages"]["peak_rss_mb"]) == stages
     assert all(v > 0 for v in payload["stages"]["peak_rss_mb"].values())
     state = load_checkpoint(tmp_path / "checkpoint.pt")
     assert state["progress"]["round"] == 2
@@ -74,6 +88,10 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     assert (tmp_path / "evaluate" / "metrics.md").exists()
     with pytest.raises(ValueError, match="unknown config key 'evaluation.episods'"):
         evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episods=1"])
+    with pytest.raises(ValueError, match=r"evaluation.goal_split: expected one of .*got 'tset'"):
+        evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.goal_split=tset"])
+    with pytest.raises(ValueError, match="task='pinch'.*trained on task 'synthetic_poke'"):
+        evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["task=pinch"])
 
 
 def test_recipe_resumes_after_sigkill_without_losing_or_repeating_work(tmp_path):
@@ -127,3 +145,16 @@ def test_recipe_rejects_unknown_keys_before_doing_any_work(tmp_path):
     with pytest.raises(ValueError, match="unknown config key"):
         deformnet.main(cfg)
     assert not (tmp_path / "checkpoint.pt").exists()
+
+
+def test_compare_methods_refuses_methods_that_started_an_episode_from_different_states():
+    from deformnet_recipes.deformnet.deformnet_utils import ENV_METRICS
+    from deformnet_recipes.deformnet.evaluation import check_same_start_states, noop_episodes
+
+    start = {f"start_{name}": 0.01 for name in ENV_METRICS} | {"start_success": False}
+    episodes = [{**start, "chamfer_distance": 0.005}, {**start, "chamfer_distance": 0.002}]
+    moved = [dict(episodes[0]), {**episodes[1], "start_soft_iou": 0.02}]
+    check_same_start_states({"A": {"episodes": episodes}, "B": {"episodes": [dict(e) for e in episodes]}})
+    with pytest.raises(RuntimeError, match="episode 1: start_soft_iou is 0.01 for A but 0.02 for B"):
+        check_same_start_states({"A": {"episodes": episodes}, "B": {"episodes": moved}})
+    assert noop_episodes(episodes)[0]["chamfer_distance"] == 0.01 and noop_episodes(episodes)[0]["steps"] == 0

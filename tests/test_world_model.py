@@ -399,3 +399,24 @@ def test_reward_to_go_discounts_from_each_step_and_centres_on_the_best_candidate
     torch.testing.assert_close(plain, torch.tensor([[2.75, 3.5, 3.0], [0.25, 0.5, 1.0]]))
     centred = RewardToGo(gamma=0.5)(td.clone())["advantage"].squeeze(-1)
     torch.testing.assert_close(centred, plain - plain.amax(0, keepdim=True))
+
+
+def test_latent_env_step_rejects_nan_action_naming_the_count():
+    model = _model()
+    env = DeformNetLatentEnv(model, ASYM)
+    td = _latent(model, 3)
+    action = torch.zeros(3, A)
+    action[0, 1] = action[2, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"action: 2 non-finite value"):
+        env.step(td.set("action", action))
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_latent_env_rollout_rejects_nan_action(fast):
+    model = _model()
+    env = DeformNetLatentEnv(model, ASYM, fast_rollout=fast)
+    action = torch.zeros(3, A)
+    action[1, 0] = float("inf")
+    with pytest.raises(ValueError, match=r"action: 1 non-finite value"):
+        env.rollout(2, lambda td: td.set("action", action.clone()), tensordict=_latent(model, 3),
+                    auto_reset=False)

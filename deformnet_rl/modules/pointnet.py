@@ -151,6 +151,11 @@ class PointNetEncoder(nn.Module):
         stats_dim = 6 if config.color_statistics else 0
         self.deformation_head = _head(global_dim, config.head_dims, config.deformation_dim)
         self.appearance_head = _head(global_dim + stats_dim, config.head_dims, config.appearance_dim)
+        # Standardisation of the embedding the dynamics sees (identity until fitted). Between two states one
+        # primitive apart the embedding moves by ~1e-4 of its magnitude (measured on SyntheticPoke), so an
+        # RSSM trained on the raw embedding fits its constant part and predicts no change.
+        self.register_buffer("embedding_loc", torch.zeros(self.embedding_dim))
+        self.register_buffer("embedding_scale", torch.ones(()))
 
     @property
     def deformation_dim(self) -> int:
@@ -181,7 +186,33 @@ class PointNetEncoder(nn.Module):
             global_appearance = torch.cat([global_appearance, mean, std], dim=-1)
         e_d = self.deformation_head(global_geometry)
         e_a = self.appearance_head(global_appearance)
-        return torch.cat([e_d, e_a], dim=-1), e_d, e_a
+        embedding = (torch.cat([e_d, e_a], dim=-1) - self.embedding_loc) / self.embedding_scale
+        return embedding, e_d, e_a
+
+    @torch.no_grad()
+    def fit_embedding_normalization(self, point_clouds: torch.Tensor, chunk: int = 64) -> None:
+        """Standardise ``embedding`` over these clouds: per-entry mean removed, one global scale (the RMS
+        deviation) so that distances keep their geometry. ``e_d``/``e_a`` (what the NeRF decodes) are
+        unchanged; :meth:`latents_from_embedding` undoes it.
+
+        Args:
+            point_clouds: ``(B, N, 6)`` with B >= 2 (e.g. every frame of the replay buffer).
+        """
+        if point_clouds.ndim != 3 or point_clouds.shape[0] < 2:
+            raise ValueError(f"fit_embedding_normalization: expected (B >= 2, N, 6) clouds, got {tuple(point_clouds.shape)}")
+        was = self.training
+        self.eval()
+        raw = torch.cat([torch.cat(self(point_clouds[i:i + chunk])[1:], dim=-1) for i in range(0, len(point_clouds), chunk)])
+        self.train(was)
+        loc = raw.mean(0)
+        scale = (raw - loc).pow(2).mean().sqrt().clamp_min(1e-8)
+        self.embedding_loc.copy_(loc)
+        self.embedding_scale.copy_(scale)
+
+    def latents_from_embedding(self, embedding: torch.Tensor):
+        """``(e_d, e_a)`` of a (possibly predicted) standardised ``embedding``, for the NeRF to decode."""
+        raw = embedding * self.embedding_scale + self.embedding_loc
+        return raw[..., : self.deformation_dim], raw[..., self.deformation_dim:]
 
     def as_tensordict_module(
         self,

@@ -27,6 +27,7 @@ from deformnet_rl._validation import as_float_tensor, check_finite, check_last_d
 __all__ = [
     "RenderingConfig",
     "rays_through_pixels",
+    "ray_box_intersection",
     "sample_stratified",
     "sample_pdf",
     "volume_render",
@@ -57,6 +58,10 @@ class RenderingConfig:
     """Jitter samples inside their bins while training (stratified sampling); eval uses bin centres."""
     background_color: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Color (in [0, 1]) seen through the unabsorbed part of a ray; must match the images' background."""
+    bounds: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    """Axis-aligned box ``(lo, hi)`` (metres) outside which the field is empty: each ray is integrated only
+    over its part inside the box (and inside ``[near, far]``), so every sample lands where the object can
+    be; a ray that misses the box shows the background. ``None``: the whole ``[near, far]``."""
 
 
 def rays_through_pixels(intrinsics, extrinsics, uv):
@@ -84,22 +89,58 @@ def rays_through_pixels(intrinsics, extrinsics, uv):
     return origins, dirs / norm[..., None], 1.0 / norm
 
 
+def ray_box_intersection(origins, directions, lo, hi, near: float = 0.0, far: float = float("inf")):
+    """Entry and exit distances of rays through an axis-aligned box (slab method), clipped to ``[near, far]``.
+
+    Args:
+        origins, directions: ``(..., 3)`` rays (directions need not be unit; distances are in their units).
+        lo, hi: ``(3,)`` box corners.
+        near, far: the distances are clipped to this interval.
+
+    Returns:
+        ``(t_near (...), t_far (...))`` with ``t_near <= t_far``; a ray that misses the box gets
+        ``t_near == t_far`` (an empty interval).
+
+    Examples:
+        >>> o = torch.tensor([[0.0, 0.0, -1.0], [2.0, 2.0, -1.0]]); d = torch.tensor([[0.0, 0.0, 1.0]] * 2)
+        >>> t0, t1 = ray_box_intersection(o, d, torch.tensor([-0.5] * 3), torch.tensor([0.5] * 3))
+        >>> t0.tolist(), t1.tolist()
+        ([0.5, 0.0], [1.5, 0.0])
+    """
+    lo = torch.as_tensor(lo, dtype=origins.dtype, device=origins.device)
+    hi = torch.as_tensor(hi, dtype=origins.dtype, device=origins.device)
+    # a zero direction component gives +-inf slab distances, which the min/max below handle
+    inv = 1.0 / torch.where(directions == 0, torch.full_like(directions, 1e-12), directions)
+    t_lo, t_hi = (lo - origins) * inv, (hi - origins) * inv
+    t_near = torch.minimum(t_lo, t_hi).amax(dim=-1).clamp(min=near)
+    t_far = torch.maximum(t_lo, t_hi).amin(dim=-1).clamp(max=far)
+    t_far = torch.maximum(t_far, t_near)
+    return t_near, t_far
+
+
 def sample_stratified(
-    near: float, far: float, batch_shape, num_samples: int, *, perturb: bool, device=None, dtype=torch.float32
+    near, far, batch_shape, num_samples: int, *, perturb: bool, device=None, dtype=torch.float32
 ) -> torch.Tensor:
     """Distances ``(*batch_shape, num_samples)`` in ``[near, far]``, one per equal bin, sorted.
 
-    With ``perturb`` each sample is uniform inside its bin (NeRF eq. (2) stratification), otherwise it is
+    ``near`` and ``far`` are floats, or tensors broadcastable to ``batch_shape`` (one interval per ray,
+    e.g. from :func:`ray_box_intersection`; an empty interval puts every sample at ``near``). With
+    ``perturb`` each sample is uniform inside its bin (NeRF eq. (2) stratification), otherwise it is
     the bin centre, which makes rendering deterministic.
     """
-    if not 0 <= near < far:
-        raise ValueError(f"expected 0 <= near < far, got near={near}, far={far}")
     if num_samples < 1:
         raise ValueError(f"num_samples: expected >= 1, got {num_samples}")
-    edges = torch.linspace(near, far, num_samples + 1, device=device, dtype=dtype)
-    lower, width = edges[:-1], edges[1:] - edges[:-1]
     shape = (*batch_shape, num_samples)
     u = torch.rand(shape, device=device, dtype=dtype) if perturb else torch.full(shape, 0.5, device=device, dtype=dtype)
+    if isinstance(near, torch.Tensor) or isinstance(far, torch.Tensor):
+        near_t = torch.as_tensor(near, device=device, dtype=dtype)[..., None]
+        far_t = torch.as_tensor(far, device=device, dtype=dtype)[..., None]
+        bins = torch.arange(num_samples, device=device, dtype=dtype)
+        return near_t + (bins + u) / num_samples * (far_t - near_t)
+    if not 0 <= near < far:
+        raise ValueError(f"expected 0 <= near < far, got near={near}, far={far}")
+    edges = torch.linspace(near, far, num_samples + 1, device=device, dtype=dtype)
+    lower, width = edges[:-1], edges[1:] - edges[:-1]
     return lower + u * width
 
 
@@ -144,12 +185,13 @@ def volume_render(sigma, rgb, t, far: float, background_color=None):
 
     Args:
         sigma: ``(..., S)`` density (1/metre); rgb: ``(..., S, 3)``; t: ``(..., S)`` sorted distances.
-        far: alpha_f; background_color: ``(3,)`` or None for black.
+        far: alpha_f, a float or a ``(...)`` tensor (one per ray); background_color: ``(3,)`` or None for black.
 
     Returns:
         dict with ``rgb (..., 3)``, ``opacity (..., )`` = sum of weights, ``distance (..., )`` = expected
         termination distance given that the ray terminates, and ``weights (..., S)``.
     """
+    far = far[..., None] if isinstance(far, torch.Tensor) else far
     deltas = torch.cat([t[..., 1:] - t[..., :-1], (far - t[..., -1:]).clamp_min(0.0)], dim=-1)
     optical = sigma * deltas
     alpha = 1.0 - torch.exp(-optical)
@@ -215,29 +257,44 @@ class NeRFRenderer(nn.Module):
         self.field = field
         self.fine_field = fine_field
         self.register_buffer("background_color", bg, persistent=False)
+        if config.bounds is not None:
+            box = torch.as_tensor(config.bounds, dtype=torch.float32)
+            if box.shape != (2, 3) or not bool((box[0] < box[1]).all()):
+                raise ValueError(f"RenderingConfig.bounds: expected (lo, hi) with lo < hi per axis, got {config.bounds}")
+            self.register_buffer("bounds", box, persistent=False)
+        else:
+            self.bounds = None
 
     @property
     def hierarchical(self) -> bool:
         return self.config.num_importance_samples > 0
 
-    def _composite(self, field, origins, directions, t, e_d, e_a):
+    def _composite(self, field, origins, directions, t, e_d, e_a, far):
         positions = origins[..., None, :] + t[..., None] * directions[..., None, :]
         sigma, rgb = field(positions, directions, e_d, e_a)
-        return volume_render(sigma, rgb, t, self.config.far, self.background_color.to(rgb.dtype))
+        return volume_render(sigma, rgb, t, far, self.background_color.to(rgb.dtype))
+
+    def ray_interval(self, origins, directions):
+        """``(near, far)`` of each ray: the config's floats, or per-ray tensors clipped to ``bounds``."""
+        cfg = self.config
+        if self.bounds is None:
+            return cfg.near, cfg.far
+        return ray_box_intersection(origins, directions, self.bounds[0], self.bounds[1], cfg.near, cfg.far)
 
     def forward(self, origins, directions, deformation_latent, appearance_latent, depth_scale=None):
         cfg = self.config
         jitter = self.training and cfg.perturb
-        t = sample_stratified(cfg.near, cfg.far, origins.shape[:-1], cfg.num_samples, perturb=jitter,
+        near, far = self.ray_interval(origins, directions)
+        t = sample_stratified(near, far, origins.shape[:-1], cfg.num_samples, perturb=jitter,
                               device=origins.device, dtype=origins.dtype)
-        coarse = self._composite(self.field, origins, directions, t, deformation_latent, appearance_latent)
+        coarse = self._composite(self.field, origins, directions, t, deformation_latent, appearance_latent, far)
         result = coarse
         out = {}
         if self.hierarchical:
             t_fine = sample_pdf(t, coarse["weights"].detach(), cfg.num_importance_samples, deterministic=not jitter)
             t_all, _ = torch.sort(torch.cat([t, t_fine.detach()], dim=-1), dim=-1)
             field = self.fine_field if self.fine_field is not None else self.field
-            result = self._composite(field, origins, directions, t_all, deformation_latent, appearance_latent)
+            result = self._composite(field, origins, directions, t_all, deformation_latent, appearance_latent, far)
             out["rgb_coarse"] = coarse["rgb"]
             out["opacity_coarse"] = coarse["opacity"]
         depth = result["distance"] if depth_scale is None else result["distance"] * depth_scale

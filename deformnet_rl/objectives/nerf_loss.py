@@ -15,7 +15,28 @@ from deformnet_rl._validation import check_finite
 from deformnet_rl.modules.pointnet import validate_point_cloud
 from deformnet_rl.modules.rendering import NeRFRenderer, rays_through_pixels
 
-__all__ = ["NeRFLoss", "validate_views"]
+__all__ = ["NeRFLoss", "validate_views", "object_mask"]
+
+
+def object_mask(depth: torch.Tensor, origins: torch.Tensor, directions: torch.Tensor, depth_scale: torch.Tensor,
+                bounds) -> torch.Tensor:
+    """Pixels whose depth return lies inside the workspace box: the object (and tools), not the table.
+
+    Args:
+        depth: ``(..., P)`` camera-frame z (metres; 0, NaN or inf = no return).
+        origins, directions: ``(..., P, 3)`` unit rays of those pixels; depth_scale: ``(..., P)`` (see
+            :func:`~deformnet_rl.modules.rendering.rays_through_pixels`).
+        bounds: ``(lo, hi)`` box corners.
+
+    Returns:
+        ``(..., P)`` bool.
+    """
+    box = torch.as_tensor(bounds, dtype=origins.dtype, device=origins.device)
+    valid = torch.isfinite(depth) & (depth > 0)
+    t = torch.where(valid, depth, torch.zeros_like(depth)) / depth_scale
+    points = origins + t[..., None] * directions
+    inside = ((points >= box[0]) & (points <= box[1])).all(dim=-1)
+    return valid & inside
 
 
 def validate_views(rgb, intrinsics, extrinsics, *, principal_point_tolerance: float = 0.25, names=None):
@@ -86,6 +107,13 @@ class NeRFLoss(LossModule):
         renderer: :class:`~deformnet_rl.modules.NeRFRenderer` around the conditional field.
         num_rays: pixels drawn per observation per call (paper: 8 views of 128x128 images).
         principal_point_tolerance: see :func:`validate_views`.
+        workspace_bounds: ``(lo, hi)`` box of the workspace (metres). When given and the input has
+            ``depth``, pixels whose depth return falls outside it (table, walls, sky) get the renderer's
+            background color as their target, so the field models the object over a plain background
+            instead of spending itself on the table; :func:`object_mask` marks the object pixels.
+        object_ray_fraction: share of the rays drawn among the object pixels (the rest uniformly among the
+            pixels whose ray crosses the renderer's box, or all pixels). The object covers a few percent of
+            the pixels: uniform rays would barely see it. Needs ``workspace_bounds``.
 
     Input entries (names settable with :meth:`set_keys`): ``point_cloud (*B, N, 6)``,
     ``rgb (*B, V, H, W, 3)`` uint8 or float in [0, 1], ``intrinsics (*B, V, 3, 3)``,
@@ -125,6 +153,7 @@ class NeRFLoss(LossModule):
         Attributes:
             point_cloud: colored cloud ``(*B, N, 6)`` fed to the encoder. Defaults to ``"point_cloud"``.
             rgb: target images ``(*B, V, H, W, 3)``. Defaults to ``"rgb"``.
+            depth: ``(*B, V, H, W, 1)`` camera-frame z, read only with ``workspace_bounds``. Defaults to ``"depth"``.
             intrinsics: ``(*B, V, 3, 3)``. Defaults to ``"intrinsics"``.
             extrinsics: ``(*B, V, 4, 4)`` camera-to-world. Defaults to ``"extrinsics"``.
             embedding: written: ``[e_d | e_a]``. Defaults to ``"embedding"``.
@@ -134,6 +163,7 @@ class NeRFLoss(LossModule):
 
         point_cloud: NestedKey = "point_cloud"
         rgb: NestedKey = "rgb"
+        depth: NestedKey = "depth"
         intrinsics: NestedKey = "intrinsics"
         extrinsics: NestedKey = "extrinsics"
         embedding: NestedKey = "embedding"
@@ -144,10 +174,21 @@ class NeRFLoss(LossModule):
     default_keys = _AcceptedKeys
 
     def __init__(self, encoder: nn.Module, renderer: NeRFRenderer, *, num_rays: int = 1024,
-                 principal_point_tolerance: float = 0.25):
+                 principal_point_tolerance: float = 0.25, workspace_bounds=None, object_ray_fraction: float = 0.0):
         super().__init__()
         if num_rays < 1:
             raise ValueError(f"num_rays: expected >= 1, got {num_rays}")
+        if not 0.0 <= object_ray_fraction <= 1.0:
+            raise ValueError(f"object_ray_fraction: expected a value in [0, 1], got {object_ray_fraction}")
+        if object_ray_fraction > 0 and workspace_bounds is None:
+            raise ValueError("object_ray_fraction > 0 needs workspace_bounds (the box that defines object pixels)")
+        if workspace_bounds is not None:
+            box = torch.as_tensor(workspace_bounds, dtype=torch.float32)
+            if box.shape != (2, 3) or not bool((box[0] < box[1]).all()):
+                raise ValueError(f"workspace_bounds: expected (lo, hi) with lo < hi per axis, got {workspace_bounds}")
+            workspace_bounds = box.tolist()
+        self.workspace_bounds = workspace_bounds
+        self.object_ray_fraction = float(object_ray_fraction)
         if not isinstance(renderer, NeRFRenderer):
             raise TypeError(f"renderer: expected a NeRFRenderer, got {type(renderer).__name__}")
         self.encoder = encoder
@@ -204,17 +245,25 @@ class NeRFLoss(LossModule):
         K = K.reshape(B, V, 3, 3)
         T = T.reshape(B, V, 4, 4)
 
-        # Rays of every pixel, then a uniform draw over all pixels of all views of each observation. The
-        # full grid costs one small matmul per pixel, far below one field evaluation per drawn ray, and
-        # validates each camera once instead of once per ray.
+        # Rays of every pixel, then a draw over all pixels of all views of each observation. The full grid
+        # costs one small matmul per pixel, far below one field evaluation per drawn ray, and validates each
+        # camera once instead of once per ray.
         uv = cameras.pixel_coordinates(H, W, device=rgb.device, dtype=rgb.dtype).reshape(H * W, 2)
         origins, directions, depth_scale = rays_through_pixels(K, T, uv)  # (B, V, H*W, *)
-        pixel = torch.randint(V * H * W, (B, self.num_rays), device=rgb.device)
+        origins, directions = origins.reshape(B, V * H * W, 3), directions.reshape(B, V * H * W, 3)
+        depth_scale = depth_scale.reshape(B, V * H * W)
+        mask = None
+        if self.workspace_bounds is not None and keys.depth in tensordict.keys(True):
+            depth = tensordict.get(keys.depth).to(rgb.dtype).reshape(B, V * H * W)
+            mask = object_mask(depth, origins, directions, depth_scale, self.workspace_bounds)
+            background = self.renderer.background_color.to(rgb.dtype)
+            rgb = torch.where(mask[..., None], rgb, background)
         obs = torch.arange(B, device=rgb.device)[:, None]
+        pixel = self._draw_pixels(origins, directions, mask, B, V * H * W)
         target = rgb[obs, pixel]  # (B, R, 3)
         out = self.renderer(
-            origins.reshape(B, V * H * W, 3)[obs, pixel], directions.reshape(B, V * H * W, 3)[obs, pixel],
-            e_d.reshape(B, 1, -1), e_a.reshape(B, 1, -1), depth_scale.reshape(B, V * H * W)[obs, pixel],
+            origins[obs, pixel], directions[obs, pixel], e_d.reshape(B, 1, -1), e_a.reshape(B, 1, -1),
+            depth_scale[obs, pixel],
         )
         mse = (out["rgb"] - target).pow(2).mean()
         result = {"loss_rec": mse}
@@ -222,4 +271,28 @@ class NeRFLoss(LossModule):
             result["loss_rec_coarse"] = (out["rgb_coarse"] - target).pow(2).mean()
         result["psnr"] = -10.0 * torch.log10(mse.detach().clamp_min(1e-10))
         result["opacity"] = out["opacity"].detach().mean()
+        if mask is not None:
+            result["object_fraction"] = mask.float().mean().detach()
         return TensorDict(result, batch_size=[])
+
+    def _draw_pixels(self, origins, directions, mask, B: int, P: int) -> torch.Tensor:
+        device = origins.device
+        if mask is None and self.renderer.bounds is None:
+            return torch.randint(P, (B, self.num_rays), device=device)
+        # pixels whose ray crosses the renderer's box; the others render the background by construction
+        if self.renderer.bounds is not None:
+            near, far = self.renderer.ray_interval(origins, directions)
+            crossing = far > near
+        else:
+            crossing = torch.ones(B, P, dtype=torch.bool, device=device)
+        crossing = crossing | (mask if mask is not None else False)
+        weights = crossing.float() / crossing.float().sum(-1, keepdim=True).clamp_min(1.0)
+        if mask is not None and self.object_ray_fraction > 0:
+            objects = mask.float()
+            has = objects.sum(-1, keepdim=True) > 0
+            share = torch.where(has, torch.full_like(has, self.object_ray_fraction, dtype=weights.dtype),
+                                torch.zeros_like(has, dtype=weights.dtype))
+            weights = (1 - share) * weights + share * objects / objects.sum(-1, keepdim=True).clamp_min(1.0)
+        empty = weights.sum(-1) <= 0
+        weights = torch.where(empty[:, None], torch.ones_like(weights), weights)
+        return torch.multinomial(weights, self.num_rays, replacement=True)

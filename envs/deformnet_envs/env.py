@@ -168,6 +168,27 @@ class DeformableEnv(gym.Env):
             )
         return self._goals[name]
 
+    def split_goal_names(self, split: str) -> tuple[str, ...]:
+        """Goal names of split ``"train"``, ``"test"`` or ``"all"``."""
+        if split not in ("train", "test", "all"):
+            raise ValueError(f"split: expected 'train', 'test' or 'all', got {split!r}")
+        return self.task.split(split)
+
+    def goal_views(self, name: str) -> dict[str, np.ndarray]:
+        """The goal's ``rgb``, ``depth``, ``particles`` and the cameras' ``intrinsics``/``extrinsics``
+        (for diagnostics and planners that need goals other than the episode's). Call between episodes."""
+        goal = self.get_goal(name)
+        return {"rgb": goal.rgb.copy(), "depth": goal.depth.copy(), "particles": goal.particles.copy(),
+                "intrinsics": np.asarray(self._intrinsics).copy(), "extrinsics": np.asarray(self._extrinsics).copy()}
+
+    def goal_cost(self, particles, name: str) -> float:
+        """The task's cost (the negative reward) of ``particles (P, 3)`` against goal ``name``."""
+        saved, self.goal = self.goal, self.get_goal(name)
+        try:
+            return float(self._metrics(np.asarray(particles, dtype=np.float32))["cost"])
+        finally:
+            self.goal = saved
+
     def make_goal(self, name: str, script) -> Goal:
         """Run ``script`` (normalised actions) from the initial state and record the result.
 

@@ -82,6 +82,7 @@ class SyntheticPokeEnv(gym.Env):
                   "train": tuple(g for g in _GOALS if g not in _TEST_GOALS)}
         if goal_split not in splits:
             raise ValueError(f"goal_split: expected 'train', 'test' or 'all', got {goal_split!r}")
+        self._splits = splits
         self._goal_names = splits[goal_split]
         self.randomize_lighting = bool(randomize_lighting)
         self.max_steps = int(max_steps)
@@ -138,6 +139,27 @@ class SyntheticPokeEnv(gym.Env):
         out = render_rgbd(shapes, self._K, self._T, self.resolution, self.resolution, light=light,
                           background=(0.35, 0.38, 0.4))
         return out["rgb"].numpy(), out["depth"].numpy().astype(np.float32)
+
+    def split_goal_names(self, split: str) -> tuple[str, ...]:
+        """Goal names of split ``"train"``, ``"test"`` or ``"all"``."""
+        if split not in self._splits:
+            raise ValueError(f"split: expected 'train', 'test' or 'all', got {split!r}")
+        return self._splits[split]
+
+    def goal_views(self, name: str) -> dict[str, np.ndarray]:
+        """The goal's ``rgb``, ``depth``, ``particles`` and the cameras' ``intrinsics``/``extrinsics``."""
+        if name not in self.goals:
+            raise ValueError(f"goal: expected one of {sorted(self.goals)}, got {name!r}")
+        g = self.goals[name]
+        return {"rgb": g["rgb"].copy(), "depth": g["depth"].copy(), "particles": g["particles"].copy(),
+                "intrinsics": self._K.numpy().copy(), "extrinsics": self._T.numpy().copy()}
+
+    def goal_cost(self, particles, name: str) -> float:
+        """The task's cost (Chamfer distance, metres) of ``particles (P, 3)`` against goal ``name``."""
+        if name not in self.goals:
+            raise ValueError(f"goal: expected one of {sorted(self.goals)}, got {name!r}")
+        x = torch.as_tensor(np.asarray(particles, dtype=np.float32))
+        return float(chamfer_distance(x, torch.from_numpy(self.goals[name]["particles"])))
 
     # -- gym API ------------------------------------------------------------------------------------------
     def reset(self, *, seed=None, options=None):

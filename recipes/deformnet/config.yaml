@@ -51,6 +51,10 @@ representation:
   num_fine_samples: 0        # hierarchical samples (0: off)
   near: 0.15
   far: 0.5
+  clip_to_workspace: true    # integrate each ray only inside env.bounds (the field is empty outside)
+  mask_background: true      # pixels whose depth falls outside env.bounds are supervised as background
+  object_ray_fraction: 0.5   # share of rays drawn through object pixels (needs mask_background)
+  train_on_next: true        # also train on the ("next", ...) frame of each transition (the last frame)
   log_every: 50
 
 dynamics:
@@ -66,6 +70,8 @@ dynamics:
   free_nats: 1.0
   refresh_every: 50          # re-encode the buffer's embeddings with the newest encoder every N updates
   reward_scale: 100.0         # rewards (negative costs, metres) x this: unit-variance NLL then fits cm
+  relabel_fraction: 0.5      # share of sequences whose goal is a stored state (hindsight; CD tasks only)
+  relabel_goals: 64          # size of the pool of stored states used as relabeled goals
   log_every: 50
 
 planning:
@@ -75,12 +81,19 @@ planning:
   top_k: 8
   gradient_steps: 2          # iCEM gradient refinement (0: off)
   return_threshold: null     # stop planning early once the predicted return exceeds it
+  objective: sum             # sum: summed predicted rewards | terminal: cost of the final state (eq. 1)
 
 evaluation:
   episodes: 2                # closed-loop episodes on the test goals (paper: 100 trajectories)
   goal_split: test
   video: true
   compare_random: true       # also evaluate a uniform random policy on the same goals and seeds
+
+diagnostics:                 # per-round checks of every rung on held-out data (rungs.py)
+  enabled: true
+  trajectories: 2            # held-out random trajectories (never in the replay buffer)
+  nerf_frames: 4             # held-out frames rendered for the NeRF check
+  planner_episodes: 2        # closed-loop episodes on train and on test goals per round (0: off)
 
 logger:
   backend: wandb             # wandb | csv | none

@@ -14,6 +14,7 @@ import hydra
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 from tqdm.auto import tqdm
@@ -33,7 +34,14 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     with_embedding_slots,
     write_results,
 )
-from deformnet_recipes.deformnet.evaluation import compare_methods, save_model_figures
+from deformnet_recipes.deformnet.evaluation import compare_methods, evaluate_policy, save_model_figures
+from deformnet_recipes.deformnet.rungs import (
+    collect_heldout,
+    goal_set,
+    measure_rungs,
+    save_rungs_figure,
+    true_costs,
+)
 from deformnet_rl.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -41,6 +49,39 @@ from deformnet_rl.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
+from deformnet_rl.diagnostics import pairwise_chamfer
+from deformnet_rl.relabeling import GoalRelabeler
+from deformnet_rl.scoring import cost_of
+
+_FRAME_KEYS = ("point_cloud", "rgb", "depth", "intrinsics", "extrinsics")
+
+
+def nerf_frames(sample: TensorDictBase, use_next: bool) -> TensorDictBase:
+    """The frames a NeRF step trains on: each sampled transition's current frame or, with ``use_next``, its
+    current or next frame at random (the next frame of a trajectory's last step is stored nowhere else)."""
+    frames = sample.select(*_FRAME_KEYS)
+    if use_next:
+        pick = torch.rand(sample.batch_size) < 0.5
+        nxt = sample.get("next").select(*_FRAME_KEYS)
+        frames = TensorDict({k: torch.where(pick.reshape(-1, *[1] * (frames[k].ndim - 1)), nxt[k], frames[k])
+                             for k in _FRAME_KEYS}, sample.batch_size)
+    return frames
+
+
+def update_goal_pool(relabeler: GoalRelabeler, storage, encoder, pool: int, seed: int, costs_done: dict) -> None:
+    """Pool of stored next states as relabeled goals: costs (Chamfer, metres) of every stored next state
+    against each, computed when the buffer grew; embeddings refreshed with the current encoder."""
+    n = len(storage)
+    if costs_done.get("n") != n:
+        g = torch.Generator().manual_seed(seed + n)
+        costs_done["pool"] = torch.randperm(n, generator=g)[: min(pool, n)]
+        particles = storage[torch.arange(n)]["next", "particles"]
+        costs_done["costs"] = torch.from_numpy(pairwise_chamfer(particles, particles[costs_done["pool"]]))
+        costs_done["n"] = n
+    with torch.no_grad():
+        encoder.eval()
+        goals = encoder(storage[costs_done["pool"]]["next", "point_cloud"])[0]
+    relabeler.set_pool(goals, costs_done["costs"])
 
 
 def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: int, progress: dict, desc: str,
@@ -59,7 +100,7 @@ def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: i
             # ids restart in every collector: offset them so that slices never join two trajectories
             batch.set(("collector", "traj_ids"), traj - traj.min() + progress["next_traj_id"])
             progress["next_traj_id"] = int(batch.get(("collector", "traj_ids")).max()) + 1
-            buffer.extend(with_embedding_slots(batch.cpu(), embedding_dim))
+            buffer.extend(with_embedding_slots(batch.cpu(), embedding_dim, first_index=len(buffer)))
             progress["collected"] += 1
             bar.update(1)
             on_batch()
@@ -92,6 +133,14 @@ def main(cfg: DictConfig) -> dict:
     progress = {"round": 0, "collected": 0, "next_traj_id": 0, "rep_updates": 0, "dyn_updates": 0}
 
     buffer_dir = out / "buffer"
+    relabel = cfg.dynamics.relabel_fraction > 0 and cfg.task.metrics[0] == "chamfer_distance"
+    if cfg.dynamics.relabel_fraction > 0 and not relabel:
+        print(f"goal relabeling off: the cost of {cfg.task.name} is {cfg.task.metrics[0]}, not a Chamfer distance "
+              "between states")
+    relabeler = GoalRelabeler(cfg.dynamics.relabel_fraction if relabel else 0.0,
+                              reward_scale=cfg.dynamics.reward_scale, seed=cfg.seed)
+    pool_cache: dict = {}
+    rungs_history: list[dict] = []
 
     def checkpoint():
         # The frames are already on disk (memmap in buffer/storage); dumping in place writes only the
@@ -102,7 +151,7 @@ def main(cfg: DictConfig) -> dict:
              "world_model": world_model.state_dict(), "rep_optim": rep_optim.state_dict(),
              "dyn_optim": dyn_optim.state_dict(), "rng": rng_state(), "buffer_len": len(sequences),
              "config": OmegaConf.to_container(cfg, resolve=True), "timings": timings,
-             "peak_rss_mb": peak_rss_mb},
+             "peak_rss_mb": peak_rss_mb, "diagnostics": rungs_history},
             ckpt_path,
         )
 
@@ -124,6 +173,7 @@ def main(cfg: DictConfig) -> dict:
         progress.update(state["progress"])
         timings.update(state["timings"])
         peak_rss_mb.update(state["peak_rss_mb"])
+        rungs_history[:] = state.get("diagnostics", [])
         set_rng_state(state["rng"])
         print(f"resumed from {ckpt_path}: {progress}")
     elif cfg.resume:
@@ -138,6 +188,33 @@ def main(cfg: DictConfig) -> dict:
         collect(env, None, cfg.collect.random_trajectories, max_steps, sequences, emb_dim, progress,
                 "collect (random)", checkpoint)
     mark("collect_random", t0)
+
+    # -- held-out data for the diagnostics: random trajectories never stored, and the goals of both splits
+    heldout = goals = goal_costs = test_env = None
+    if cfg.diagnostics.enabled:
+        t0 = time.perf_counter()
+        heldout_path = out / "heldout.pt"
+        if heldout_path.exists():
+            heldout = torch.load(heldout_path, weights_only=False)
+        else:
+            heldout = collect_heldout(env, cfg.diagnostics.trajectories, max_steps, seed=cfg.seed + 500)
+            torch.save(heldout, heldout_path)
+        goals = {split: goal_set(env, split) for split in ("train", "test")}
+        goal_costs = {split: true_costs(env, heldout, goals[split]) for split in goals}
+        mark("diagnostics", t0)
+
+    def closed_loop(split: str):
+        nonlocal test_env
+        if split == "test" and test_env is None:
+            test_env = make_env(cfg, goal_split=cfg.evaluation.goal_split, seed=cfg.seed + 1000)
+        run_env = env if split == "train" else test_env
+        policy = make_policy(cfg, encoder.eval(), world_model.eval(), run_env)
+        rows, _ = evaluate_policy(run_env, policy, cfg.diagnostics.planner_episodes, max_steps,
+                                  seed=cfg.seed + 2000, desc=f"diagnostics ({split} goals)")
+        final = float(np.mean([cost_of(r, cfg.task.metrics)[1] for r in rows]))
+        start = float(np.mean([cost_of({k[6:]: v for k, v in r.items() if k.startswith("start_")},
+                                       cfg.task.metrics)[1] for r in rows]))
+        return final, start
 
     for round_ in range(progress["round"], cfg.collect.rounds + 1):
         target_collected = cfg.collect.random_trajectories + round_ * cfg.collect.trajectories_per_round
@@ -160,7 +237,7 @@ def main(cfg: DictConfig) -> dict:
             t0 = time.perf_counter()
             n_rep = min(block, rep_target - progress["rep_updates"])
             for _ in range(n_rep):
-                losses = nerf_loss(frames.sample())
+                losses = nerf_loss(nerf_frames(frames.sample(), cfg.representation.train_on_next))
                 rep_optim.zero_grad()
                 losses["loss_rec"].backward()
                 rep_optim.step()
@@ -173,10 +250,14 @@ def main(cfg: DictConfig) -> dict:
             mark("representation", t0)
             t0 = time.perf_counter()
             refresh_embeddings(sequences, encoder)
+            if relabeler.fraction > 0:
+                update_goal_pool(relabeler, sequences.storage, encoder, cfg.dynamics.relabel_goals, cfg.seed,
+                                 pool_cache)
             n_dyn = min(block, dyn_target - progress["dyn_updates"])
             for _ in range(n_dyn):
                 batch = sequences.sample().reshape(cfg.dynamics.batch_size, cfg.dynamics.sequence_length)
                 batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg.dynamics.reward_scale)
+                batch = relabeler(batch)
                 losses = dynamics_loss(batch)
                 total = losses["loss_embedding"] + losses["loss_reward"] + losses["loss_kl"]
                 dyn_optim.zero_grad()
@@ -194,17 +275,30 @@ def main(cfg: DictConfig) -> dict:
         bar.close()
         save_model_figures(out / f"model_round{round_}.png", encoder, renderer, world_model, sequences.storage,
                            max_steps, logger=logger, step=progress["rep_updates"])
+        if cfg.diagnostics.enabled and len(rungs_history) <= round_:
+            t0 = time.perf_counter()
+            rung = measure_rungs(cfg, encoder, renderer, world_model, heldout, goals, goal_costs,
+                                 closed_loop if cfg.diagnostics.planner_episodes > 0 else None)
+            rungs_history.append(rung)
+            log_scalars(logger, {f"diagnostics/{k}": v for k, v in rung.items()}, progress["rep_updates"])
+            save_rungs_figure(rungs_history, out / "diagnostics.png", logger=logger, step=progress["rep_updates"])
+            print(f"diagnostics, round {round_}: " + ", ".join(f"{k} {v:.3g}" for k, v in rung.items()
+                                                                if "_k" not in k or k.endswith("_k1")))
+            mark("diagnostics", t0)
+            encoder.train(), renderer.train(), world_model.train()
         progress["round"] = round_ + 1
         checkpoint()
 
     # -- stage 4: closed-loop evaluation on the held-out goals ------------------------------------------
     t0 = time.perf_counter()
-    test_env = make_env(cfg, goal_split=cfg.evaluation.goal_split, seed=cfg.seed + 1000)
+    if test_env is None:
+        test_env = make_env(cfg, goal_split=cfg.evaluation.goal_split, seed=cfg.seed + 1000)
     encoder.eval(), renderer.eval(), world_model.eval()
     label = "DeformNet" if cfg.planner == "icem" else f"DeformNet ({cfg.planner})"
     results, table = compare_methods(cfg, test_env, encoder, world_model, label, strips_dir=out, logger=logger)
     mark("evaluate", t0, accumulate=False)
-    write_results(out, results, table, {"seconds": timings, "peak_rss_mb": peak_rss_mb})
+    write_results(out, results, table, {"seconds": timings, "peak_rss_mb": peak_rss_mb},
+                  diagnostics=rungs_history if cfg.diagnostics.enabled else None)
     print(f"\n{cfg.task.name} ({cfg.preset.name} preset), {cfg.evaluation.episodes} episodes on "
           f"{cfg.evaluation.goal_split} goals:\n{table}\n")
     print("stage wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()))

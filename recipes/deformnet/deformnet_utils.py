@@ -27,6 +27,7 @@ from deformnet_rl.objectives.nerf_loss import NeRFLoss
 from deformnet_rl.planners.advantage import RewardToGo
 from deformnet_rl.planners.icem import ICEMPlanner
 from deformnet_rl.planners.mpc import DeformNetMPCPolicy
+from deformnet_rl.scoring import SHORT_NAMES, summarise  # noqa: F401  (summarise: re-exported, it lived here)
 from deformnet_rl.transforms import RGBDToPointCloud
 from deformnet_rl.world_model import DeformNetLatentEnv, DeformNetWorldModel
 
@@ -44,14 +45,17 @@ __all__ = [
     "ENV_METRICS",
     "UNSTORED_KEYS",
     "EnvMetricsReader",
+    "summarise",
 ]
 
 CONFIG_DIR = Path(__file__).parent
 # Metrics the task envs put in `info` (deformnet_envs.env.DeformableEnv) and the recipe reads back.
 ENV_METRICS = ("chamfer_distance", "earth_movers_distance", "soft_iou", "d2cd")
-# Entries never stored: depth only serves the fusion, particles only the metrics, and the MPC policy's
-# latent and embeddings are recomputed from the stored clouds (refresh_embeddings).
-_UNSTORED = ("depth", "goal_depth", "goal_rgb", "particles", "goal_particles", "state", "belief",
+# Entries never stored: the goal's views only serve its fused cloud, and the MPC policy's latent and
+# embeddings are recomputed from the stored clouds (refresh_embeddings). Depth is kept (it marks the object
+# pixels the NeRF is supervised on) and so are the particles (privileged: the true costs of relabeled goals
+# and the diagnostics, never an input of a model).
+_UNSTORED = ("goal_depth", "goal_rgb", "goal_particles", "state", "belief",
              "previous_action", "embedding", "goal_embedding")
 UNSTORED_KEYS = (*_UNSTORED, *[("next", k) for k in _UNSTORED])
 
@@ -94,6 +98,7 @@ def validate_config(cfg: DictConfig) -> None:
         "logger.backend": ("wandb", "csv", "none"),
         "logger.mode": ("offline", "online"),
         "evaluation.goal_split": ("train", "test", "all"),
+        "planning.objective": ("sum", "terminal"),
     }
     for key, allowed in choices.items():
         value = OmegaConf.select(cfg, key)
@@ -186,8 +191,9 @@ def make_representation(cfg: DictConfig, env) -> tuple[PointNetEncoder, NeRFRend
     field = ConditionalNeRF(deformation_dim=r.deformation_dim, appearance_dim=r.appearance_dim,
                             hidden_dim=r.nerf_hidden_dim, num_density_layers=r.nerf_layers,
                             scene_center=center, scene_radius=radius)
+    bounds = [list(map(float, b)) for b in cfg.env.bounds] if r.clip_to_workspace else None
     renderer = NeRFRenderer(field, near=r.near, far=r.far, num_samples=r.num_samples,
-                            num_importance_samples=r.num_fine_samples)
+                            num_importance_samples=r.num_fine_samples, bounds=bounds)
     return encoder.to(cfg.device), renderer.to(cfg.device)
 
 
@@ -201,7 +207,10 @@ def make_world_model(cfg: DictConfig, encoder: PointNetEncoder, env) -> DeformNe
 
 
 def make_losses(cfg: DictConfig, encoder, renderer, world_model) -> tuple[NeRFLoss, DeformNetDynamicsLoss]:
-    nerf_loss = NeRFLoss(encoder, renderer, num_rays=cfg.representation.num_rays)
+    r = cfg.representation
+    nerf_loss = NeRFLoss(encoder, renderer, num_rays=r.num_rays,
+                         workspace_bounds=[list(map(float, b)) for b in cfg.env.bounds] if r.mask_background else None,
+                         object_ray_fraction=r.object_ray_fraction if r.mask_background else 0.0)
     dynamics_loss = DeformNetDynamicsLoss(world_model, kl_alpha=cfg.dynamics.kl_alpha,
                                           free_nats=cfg.dynamics.free_nats)
     return nerf_loss, dynamics_loss
@@ -211,7 +220,7 @@ def make_losses(cfg: DictConfig, encoder, renderer, world_model) -> tuple[NeRFLo
 def make_planner(cfg: DictConfig, world_model: DeformNetWorldModel, action_spec):
     """The configured planner over the latent env of ``world_model``; ``None`` for ``planner=random``."""
     p = cfg.planning
-    latent_env = DeformNetLatentEnv(world_model, action_spec.clone(), device=cfg.device)
+    latent_env = DeformNetLatentEnv(world_model, action_spec.clone(), device=cfg.device, objective=p.objective)
     if cfg.planner == "icem":
         return ICEMPlanner(latent_env, p.horizon, p.optim_steps, p.num_candidates, p.top_k,
                            grad_steps=p.gradient_steps, return_threshold=p.return_threshold,
@@ -257,7 +266,8 @@ def make_replay_buffer(cfg: DictConfig, output_dir: Path) -> tuple[TensorDictRep
 
 @torch.no_grad()
 def refresh_embeddings(buffer: TensorDictReplayBuffer, encoder: PointNetEncoder, chunk: int = 64) -> None:
-    """Re-encode every stored frame (current, next and goal clouds) with the current encoder.
+    """Re-encode every stored frame (current, next and goal clouds) with the current encoder, after
+    fitting its embedding standardisation to the stored clouds.
 
     The dynamics model trains on stored embeddings (encoder frozen, paper Sec. III-C); refreshing them on a
     schedule keeps them in step with the newest encoder without encoding every sampled batch.
@@ -266,6 +276,8 @@ def refresh_embeddings(buffer: TensorDictReplayBuffer, encoder: PointNetEncoder,
     n = len(storage)
     was_training = encoder.training
     encoder.eval()
+    if n >= 2:
+        encoder.fit_embedding_normalization(storage[torch.arange(n)]["point_cloud"])
     for start in range(0, n, chunk):
         idx = torch.arange(start, min(n, start + chunk))
         td = storage[idx]
@@ -282,9 +294,11 @@ def refresh_embeddings(buffer: TensorDictReplayBuffer, encoder: PointNetEncoder,
     encoder.train(was_training)
 
 
-def with_embedding_slots(batch: TensorDictBase, embedding_dim: int) -> TensorDictBase:
-    """Adds zero ``embedding`` entries so the memmap storage has room for them from its first write."""
+def with_embedding_slots(batch: TensorDictBase, embedding_dim: int, first_index: int = 0) -> TensorDictBase:
+    """Adds zero ``embedding`` entries so the memmap storage has room for them from its first write, and
+    ``frame_index`` (the storage position of each frame, which the goal relabeler's cost rows follow)."""
     shape = batch.batch_size
+    batch.set("frame_index", torch.arange(first_index, first_index + shape.numel()).reshape(shape))
     zeros = torch.zeros(*shape, embedding_dim)
     batch.set("embedding", zeros)
     batch.set("goal_embedding", zeros.clone())
@@ -316,31 +330,24 @@ def log_scalars(logger, values: dict, step: int) -> None:
 
 
 # ------------------------------------------------------------------------------------------- results
-def summarise(episodes: list[dict], metrics, scale: dict) -> dict:
-    """Mean and std over episodes of each metric's final value (scaled for the table)."""
-    out = {}
-    for name in metrics:
-        values = np.asarray([ep[name] for ep in episodes], dtype=np.float64) * float(scale.get(name, 1.0))
-        out[name] = {"mean": float(values.mean()), "std": float(values.std()), "n": int(values.size),
-                     "scale": float(scale.get(name, 1.0))}
-    return out
-
-
 def markdown_table(summary: dict, label: str) -> str:
+    """A one-method table (kept for old callers; the recipe writes :func:`deformnet_rl.scoring.results_table`)."""
     names = list(summary)
-    short = {"chamfer_distance": "CD", "earth_movers_distance": "EMD", "soft_iou": "SIoU", "d2cd": "D2CD"}
     head = "| method | " + " | ".join(
-        short.get(n, n) + (f" (x{summary[n]['scale']:g})" if summary[n]["scale"] != 1 else "") for n in names
+        SHORT_NAMES.get(n, n) + (f" (x{summary[n]['scale']:g})" if summary[n]["scale"] != 1 else "") for n in names
     ) + " |"
     sep = "|---|" + "---|" * len(names)
     row = f"| {label} | " + " | ".join(f"{summary[n]['mean']:.3f} ± {summary[n]['std']:.3f}" for n in names) + " |"
     return "\n".join([head, sep, row])
 
 
-def write_results(output_dir: Path, results: dict, table: str, stages: dict) -> None:
-    """``metrics.json`` (per method: summary and episodes; per stage: wall time and peak memory) and
-    ``metrics.md`` (the table)."""
+def write_results(output_dir: Path, results: dict, table: str, stages: dict,
+                  diagnostics: list | None = None) -> None:
+    """``metrics.json`` (per method: summary, episodes and the No-op cost removed; per stage: wall time and
+    peak memory; per training round: the learning diagnostics of every rung) and ``metrics.md`` (the table)."""
     output_dir.mkdir(parents=True, exist_ok=True)
     payload = {"methods": results, "stages": stages}
+    if diagnostics is not None:
+        payload["diagnostics"] = diagnostics
     (output_dir / "metrics.json").write_text(json.dumps(payload, indent=2))
     (output_dir / "metrics.md").write_text(table + "\n")

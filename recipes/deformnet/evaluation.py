@@ -9,9 +9,11 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from tqdm.auto import tqdm
 
-from deformnet_recipes.deformnet.deformnet_utils import ENV_METRICS, make_policy, markdown_table, summarise
+from deformnet_recipes.deformnet.deformnet_utils import ENV_METRICS, make_policy
+from deformnet_rl.scoring import cost_of, cost_reduction, results_table, summarise
 
-__all__ = ["compare_methods", "evaluate_checkpoint", "evaluate_policy", "save_episode_strip", "save_model_figures"]
+__all__ = ["check_same_start_states", "compare_methods", "evaluate_checkpoint", "evaluate_policy", "noop_episodes",
+           "save_episode_strip", "save_model_figures"]
 
 
 @torch.no_grad()
@@ -23,45 +25,94 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
 
     Returns:
         ``(episodes, trajectories)``: per episode the env's metrics after its last step (plus ``steps``,
-        ``success``, ``unstable``), and per episode the ``(T+1, V, H, W, 3)`` views and the goal's views.
+        ``success``, ``unstable``, ``actions``) and at its start state (``start_<metric>``,
+        ``start_success``), and per episode the ``(T+1, V, H, W, 3)`` views and the goal's views.
     """
     run_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if policy is not None else env
     results, trajectories = [], []
     for i in tqdm(range(episodes), desc=desc, unit="episode"):
         run_env.set_seed(seed + i)
         td = run_env.rollout(max_steps, policy, break_when_any_done=True, auto_reset=True)
-        last = td[-1]["next"]
+        last, first = td[-1]["next"], td[0]
         row = {name: float(last[name]) for name in ENV_METRICS}
         row.update(steps=int(td.shape[0]), success=bool(last["success"]), unstable=bool(last["unstable"]),
                    actions=td["action"].tolist())
+        # the env's metrics at reset (the info-dict reader writes them into the root of the first step):
+        # the No-op baseline of this seed
+        row.update({f"start_{name}": float(first[name]) for name in ENV_METRICS},
+                   start_success=bool(first["success"]))
         results.append(row)
         views = torch.cat([td["rgb"][:1], td["next", "rgb"]], dim=0).numpy()
         trajectories.append({"views": views, "goal": td["goal_rgb"][0].numpy(), "metrics": row})
     return results, trajectories
 
 
+def noop_episodes(episodes: list[dict]) -> list[dict]:
+    """The No-op baseline of evaluated episodes: each episode's start state, as an episode row."""
+    return [{**{name: ep[f"start_{name}"] for name in ENV_METRICS}, "steps": 0, "success": ep["start_success"],
+             "unstable": False, "actions": []} for ep in episodes]
+
+
+def check_same_start_states(results: dict, *, atol: float = 1e-6) -> None:
+    """Raise ``RuntimeError`` unless every method started episode ``i`` from the same state.
+
+    The No-op row and the paired intervals assume the start state depends on the seed only; a difference
+    means the env's reset is not deterministic under ``set_seed`` and the comparison is not paired.
+    """
+    (ref_name, ref), *others = [(name, r["episodes"]) for name, r in results.items()]
+    for name, episodes in others:
+        if len(episodes) != len(ref):
+            raise RuntimeError(f"{name} ran {len(episodes)} episodes, {ref_name} {len(ref)}: not paired")
+        for i, (a, b) in enumerate(zip(ref, episodes, strict=True)):
+            for metric in ENV_METRICS:
+                key = f"start_{metric}"
+                if abs(a[key] - b[key]) > atol:
+                    raise RuntimeError(
+                        f"episode {i}: {key} is {a[key]!r} for {ref_name} but {b[key]!r} for {name} (tolerance "
+                        f"{atol:g}); the same seed must give the same start state for the No-op row to hold"
+                    )
+
+
 def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: Path | None = None, logger=None):
     """Evaluate the configured planner (as ``label``) and, if ``evaluation.compare_random``, a random policy
-    on the same goals and seeds.
+    on the same goals and seeds, against the No-op baseline (each episode's start state).
+
+    Every method's ``"reduction"`` is the fraction of the No-op cost it removes
+    (:func:`deformnet_rl.scoring.cost_reduction`, cost chosen by :func:`deformnet_rl.scoring.cost_of`).
 
     Returns:
-        ``(results, table)``: per method its summary and episodes, and one Markdown table of all rows.
-        With ``strips_dir`` and ``evaluation.video``, each method's first episode is saved as PNG + GIF.
+        ``(results, table)``: per method (``label``, ``"No-op"``, ``"Random"``, in this order) its summary,
+        episodes and reduction, and one Markdown table of all rows
+        (:func:`deformnet_rl.scoring.results_table`). With ``strips_dir`` and ``evaluation.video``, each
+        evaluated method's first episode is saved as PNG + GIF.
+
+    Raises:
+        RuntimeError: two methods started an episode of the same seed from different states.
     """
     methods = {label: make_policy(cfg, encoder, world_model, env)}
     if cfg.evaluation.compare_random and cfg.planner != "random":
         methods["Random"] = None
-    results, rows = {}, []
+    seed, metrics = cfg.seed + 1000, list(cfg.task.metrics)
+    evaluated = {}
     for name, policy in methods.items():
         episodes, trajectories = evaluate_policy(env, policy, cfg.evaluation.episodes, cfg.env.max_steps,
-                                                 seed=cfg.seed + 1000, desc=f"evaluate ({name})")
-        summary = summarise(episodes, cfg.task.metrics, cfg.task.table_scale)
-        results[name] = {"summary": summary, "episodes": episodes}
-        rows.append(markdown_table(summary, name))
+                                                 seed=seed, desc=f"evaluate ({name})")
+        evaluated[name] = {"episodes": episodes}
         if strips_dir is not None and cfg.evaluation.video and trajectories:
             save_episode_strip(trajectories[0], strips_dir / f"episode_{name.split()[0].lower()}.png",
                                logger=logger, tag=f"evaluation/{name}")
-    table = "\n".join([*rows[0].splitlines()[:2], *[r.splitlines()[2] for r in rows]])
+    check_same_start_states(evaluated)
+    # rows: the method, then its baseline (start states of the same seeds), then the other policies
+    episodes_of = {label: evaluated[label]["episodes"], "No-op": noop_episodes(evaluated[label]["episodes"]),
+                   **{name: r["episodes"] for name, r in evaluated.items() if name != label}}
+    noop_costs = [cost_of(ep, metrics)[1] for ep in episodes_of["No-op"]]
+    cost_name = cost_of(episodes_of["No-op"][0], metrics)[0]
+    results = {}
+    for name, episodes in episodes_of.items():
+        reduction = cost_reduction([cost_of(ep, metrics)[1] for ep in episodes], noop_costs, seed=cfg.seed)
+        results[name] = {"summary": summarise(episodes, metrics, cfg.task.table_scale), "episodes": episodes,
+                         "reduction": {**reduction, "cost_metric": cost_name}}
+    table = results_table(results, metrics, cost_name, num_episodes=cfg.evaluation.episodes, seed=seed)
     return results, table
 
 
@@ -112,7 +163,12 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
     """Rebuild the models of a recipe checkpoint and run its closed-loop evaluation again.
 
     ``overrides`` are ``key=value`` strings applied to the checkpoint's config; unknown keys are errors.
+    ``task=<name>`` only checks that the checkpoint was trained on that task (its models fit no other).
     Results go to ``<checkpoint folder>/evaluate/``.
+
+    Raises:
+        ValueError: a malformed or unknown override, ``task=`` naming another task than the checkpoint's,
+            or a value ``validate_config`` rejects (e.g. an ``evaluation.goal_split`` that does not exist).
     """
     import yaml
     from omegaconf import OmegaConf
@@ -133,6 +189,12 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
         if "=" not in item:
             raise ValueError(f"override {item!r}: expected key=value")
         key, value = item.split("=", 1)
+        if key == "task":
+            if value != cfg.task.name:
+                raise ValueError(f"task={value!r}: the checkpoint {checkpoint} was trained on task "
+                                 f"{cfg.task.name!r}; evaluate it on {cfg.task.name!r} or pass a checkpoint of "
+                                 f"{value!r}")
+            continue
         if OmegaConf.select(cfg, key, default="__missing__") == "__missing__":
             raise ValueError(f"unknown config key {key!r} in override {item!r}")
         OmegaConf.update(cfg, key, yaml.safe_load(value), merge=False)  # "3" -> 3, "null" -> None, as hydra
@@ -183,8 +245,8 @@ def save_model_figures(path: Path, encoder, renderer, world_model, storage, max_
     latent = TensorDict({"state": state, "belief": belief, "goal_embedding": e0}, [1])
     imagined = world_model.imagine(latent, traj["action"][None].float())["next", "embedding_prediction"][0]
     world_model.train(was)
-    d = encoder.deformation_dim
-    dreams = [recon[0]] + [render_latents(renderer, e[:d], e[d:], K[:1], T[:1], H, W)["rgb"][0] for e in imagined]
+    dreams = [recon[0]] + [render_latents(renderer, *encoder.latents_from_embedding(e), K[:1], T[:1], H, W)["rgb"][0]
+                           for e in imagined]
     fig, axes = plt.subplots(3, n + 1, figsize=(1.7 * (n + 1), 5.3), squeeze=False)
     for t in range(n + 1):
         for row, image in enumerate((truth[t], recon[t], dreams[t])):

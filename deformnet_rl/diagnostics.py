@@ -1,0 +1,218 @@
+"""Is each rung of DeformNet learning? One measurement per rung, each against its trivial baseline.
+
+Every function takes held-out data (frames the models were not trained on) and returns plain floats, so a
+training loop can log them, store them in a results file and plot them:
+
+* :func:`nerf_diagnostics`: PSNR over the object pixels and IoU of the rendered opacity mask against the
+  object mask, against rendering the background only (what a NeRF that learned nothing but the table gives);
+* :func:`encoder_diagnostics`: Spearman rank correlation between embedding distances and true Chamfer
+  distances over pairs of states (0 for an encoder blind to shape);
+* :func:`dynamics_diagnostics`: k-step open-loop embedding error of the RSSM, against copying the last
+  embedding (a model that predicts no change);
+* :func:`reward_diagnostics`: Spearman rank correlation between the predicted reward and the true negative
+  cost over (state, goal) pairs (0 for a reward head that ignores the state or the goal).
+
+The object mask of a pixel is "its depth return lies inside the workspace box"
+(:func:`deformnet_rl.objectives.nerf_loss.object_mask`).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from scipy.stats import spearmanr
+from tensordict import TensorDict
+
+from deformnet_rl import cameras
+from deformnet_rl.metrics import chamfer_distance
+from deformnet_rl.modules.rendering import NeRFRenderer, rays_through_pixels, render_rays
+from deformnet_rl.objectives.nerf_loss import object_mask, validate_views
+
+__all__ = [
+    "nerf_diagnostics",
+    "encoder_diagnostics",
+    "dynamics_diagnostics",
+    "reward_diagnostics",
+    "pairwise_chamfer",
+]
+
+
+def _need(n: int, what: str, minimum: int) -> None:
+    if n < minimum:
+        raise ValueError(f"{what}: needs at least {minimum} held-out samples, got {n}")
+
+
+def _spearman(x, y) -> float:
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return 0.0  # a constant prediction carries no ranking
+    return float(spearmanr(x, y).statistic)
+
+
+def _psnr(mse: float) -> float:
+    return -10.0 * math.log10(max(mse, 1e-10))
+
+
+@torch.no_grad()
+def nerf_diagnostics(encoder, renderer: NeRFRenderer, point_cloud, rgb, depth, intrinsics, extrinsics, bounds,
+                     *, opacity_threshold: float = 0.5, chunk_size: int = 8192) -> dict[str, float]:
+    """Object PSNR and mask IoU of the NeRF renders of held-out frames, and the background-only baseline.
+
+    Args:
+        encoder: ``cloud (B, N, 6) -> (embedding, e_d, e_a)``.
+        renderer: the conditional NeRF renderer trained with it.
+        point_cloud: ``(B, N, 6)``; rgb: ``(B, V, H, W, 3)`` uint8 or float; depth: ``(B, V, H, W, 1)``;
+            intrinsics ``(B, V, 3, 3)``, extrinsics ``(B, V, 4, 4)`` camera-to-world.
+        bounds: ``(lo, hi)`` workspace box that defines the object pixels.
+        opacity_threshold: a pixel is rendered as object when its opacity exceeds this.
+
+    Returns:
+        ``object_psnr`` / ``object_psnr_background`` (dB over the object pixels, the model's and the
+        background-only render's), ``mask_iou`` / ``mask_iou_background`` (the latter 0 by construction),
+        ``psnr`` (all pixels) and ``object_fraction`` (share of object pixels).
+
+    Raises:
+        ValueError: no frames, or no object pixel in any of them.
+    """
+    rgb, K, T = validate_views(rgb, intrinsics, extrinsics)
+    B, V, H, W = rgb.shape[:4]
+    _need(B, "nerf_diagnostics", 1)
+    was = (encoder.training, renderer.training)
+    encoder.eval(), renderer.eval()
+    try:
+        _, e_d, e_a = encoder(point_cloud)
+        uv = cameras.pixel_coordinates(H, W, dtype=rgb.dtype).reshape(H * W, 2)
+        o, d, s = rays_through_pixels(K, T, uv)  # (B, V, HW, *)
+        o, d, s = o.reshape(B, V * H * W, 3), d.reshape(B, V * H * W, 3), s.reshape(B, V * H * W)
+        out = render_rays(renderer, o, d, e_d[:, None, :].expand(B, V * H * W, -1),
+                          e_a[:, None, :].expand(B, V * H * W, -1), s, chunk_size=chunk_size)
+    finally:
+        encoder.train(was[0]), renderer.train(was[1])
+    mask = object_mask(torch.as_tensor(depth, dtype=rgb.dtype).reshape(B, V * H * W), o, d, s, bounds)
+    if not bool(mask.any()):
+        raise ValueError("nerf_diagnostics: no pixel of these frames sees the workspace box; check bounds and depth")
+    target = rgb.reshape(B, V * H * W, 3)
+    background = renderer.background_color.to(rgb.dtype)
+    err = (out["rgb"] - target).pow(2).mean(-1)
+    err_bg = (background - target).pow(2).mean(-1)
+    rendered = out["opacity"] > opacity_threshold
+    iou = float((rendered & mask).sum()) / max(float((rendered | mask).sum()), 1.0)
+    return {
+        "object_psnr": _psnr(float(err[mask].mean())),
+        "object_psnr_background": _psnr(float(err_bg[mask].mean())),
+        "mask_iou": iou,
+        "mask_iou_background": 0.0,
+        "psnr": _psnr(float(torch.where(mask, err, (out["rgb"] - background).pow(2).mean(-1)).mean())),
+        "object_fraction": float(mask.float().mean()),
+    }
+
+
+def pairwise_chamfer(particles_a, particles_b) -> np.ndarray:
+    """``(A, B)`` Chamfer distances (metres) between every pair of two stacks of particle sets."""
+    a = torch.as_tensor(particles_a, dtype=torch.float64)
+    b = torch.as_tensor(particles_b, dtype=torch.float64)
+    out = np.empty((a.shape[0], b.shape[0]))
+    for j in range(b.shape[0]):
+        out[:, j] = chamfer_distance(a, b[j][None].expand(a.shape[0], -1, -1)).numpy()
+    return out
+
+
+@torch.no_grad()
+def encoder_diagnostics(encoder, point_cloud, particles, *, latent: str = "deformation") -> dict[str, float]:
+    """Rank correlation between embedding distance and true Chamfer distance over all pairs of states.
+
+    Args:
+        encoder: ``cloud (B, N, 6) -> (embedding, e_d, e_a)``.
+        point_cloud: ``(B, N, 6)`` held-out clouds; particles: ``(B, P, 3)`` their true particles.
+        latent: ``"deformation"`` (e_d, the shape latent) or ``"embedding"`` (all of it).
+
+    Returns:
+        ``embedding_cd_spearman`` (baseline 0) and ``pairs``.
+    """
+    B = point_cloud.shape[0]
+    _need(B, "encoder_diagnostics", 3)
+    was = encoder.training
+    encoder.eval()
+    embedding, e_d, _ = encoder(point_cloud)
+    encoder.train(was)
+    z = (e_d if latent == "deformation" else embedding).double()
+    dist = torch.cdist(z, z).numpy()
+    cd = pairwise_chamfer(particles, particles)
+    iu = np.triu_indices(B, k=1)
+    return {"embedding_cd_spearman": _spearman(dist[iu], cd[iu]), "pairs": int(iu[0].size)}
+
+
+@torch.no_grad()
+def dynamics_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.Tensor) -> dict[str, float]:
+    """k-step open-loop embedding error of the RSSM against copying the last embedding, k = 1..T.
+
+    From the posterior of the first embedding of each held-out trajectory the prior is rolled out under the
+    recorded actions and its predicted embeddings are compared with the observed ones.
+
+    Args:
+        embeddings: ``(B, T + 1, E)`` observed embeddings ``e_0 .. e_T``; actions: ``(B, T, A)``.
+
+    Returns:
+        ``rssm_error_k{k}`` and ``copy_error_k{k}`` (mean squared error per embedding entry), and
+        ``rssm_over_copy`` (their ratio averaged over k; below 1 means the model predicts change).
+    """
+    B, T1, _ = embeddings.shape
+    _need(B, "dynamics_diagnostics", 1)
+    if T1 < 2 or actions.shape[:2] != (B, T1 - 1):
+        raise ValueError(f"dynamics_diagnostics: expected embeddings (B, T+1, E) and actions (B, T, A), got "
+                         f"{tuple(embeddings.shape)} and {tuple(actions.shape)}")
+    was = world_model.training
+    world_model.eval()
+    _, state, belief = world_model.initial_posterior(embeddings[:, 0])
+    latent = TensorDict({"state": state, "belief": belief,
+                         "goal_embedding": embeddings.new_zeros(B, world_model.goal_embedding_dim)}, [B])
+    predicted = world_model.imagine(latent, actions.float())["next", "embedding_prediction"]
+    world_model.train(was)
+    out, ratios = {}, []
+    for k in range(1, T1):
+        model = float((predicted[:, k - 1] - embeddings[:, k]).pow(2).mean())
+        copy = float((embeddings[:, 0] - embeddings[:, k]).pow(2).mean())
+        out[f"rssm_error_k{k}"], out[f"copy_error_k{k}"] = model, copy
+        ratios.append(model / max(copy, 1e-12))
+    out["rssm_over_copy"] = float(np.mean(ratios))
+    return out
+
+
+@torch.no_grad()
+def reward_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.Tensor, goal_embeddings: torch.Tensor,
+                       true_costs) -> dict[str, float]:
+    """Rank correlation between predicted reward and true ``-cost`` over (state, goal) pairs.
+
+    The latent of each held-out state is the posterior filtered along its trajectory (as at acting time);
+    the reward head is evaluated on it against every goal.
+
+    Args:
+        embeddings: ``(B, T + 1, E)`` observed embeddings of held-out trajectories; actions ``(B, T, A)``.
+        goal_embeddings: ``(G, E_g)`` goals.
+        true_costs: ``(B, T, G)`` true cost of state ``t + 1`` of trajectory ``b`` against goal ``g``.
+
+    Returns:
+        ``reward_spearman`` over all pairs (baseline 0), ``reward_spearman_within_goal`` (mean over goals of
+        the correlation across states: does it rank states for a fixed goal?) and ``pairs``.
+    """
+    B, T1, E = embeddings.shape
+    G = goal_embeddings.shape[0]
+    costs = np.asarray(true_costs, dtype=np.float64)
+    if costs.shape != (B, T1 - 1, G):
+        raise ValueError(f"reward_diagnostics: true_costs: expected shape {(B, T1 - 1, G)}, got {costs.shape}")
+    _need(B * (T1 - 1), "reward_diagnostics", 2)
+    was = world_model.training
+    world_model.eval()
+    data = TensorDict({"embedding": embeddings[:, :-1], "action": actions.float(),
+                       "next": {"embedding": embeddings[:, 1:]}}, [B, T1 - 1])
+    post = world_model.observe(data)
+    belief, state = post["next", "belief"], post["next", "state"]  # (B, T, *)
+    predicted = np.empty((B, T1 - 1, G))
+    for g in range(G):
+        goal = goal_embeddings[g].expand(B, T1 - 1, -1)
+        predicted[..., g] = world_model.reward_predictor(belief, state, goal)[..., 0].numpy()
+    world_model.train(was)
+    within = [_spearman(predicted[..., g].ravel(), -costs[..., g].ravel()) for g in range(G)]
+    return {"reward_spearman": _spearman(predicted.ravel(), -costs.ravel()),
+            "reward_spearman_within_goal": float(np.mean(within)), "pairs": int(costs.size)}

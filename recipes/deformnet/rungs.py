@@ -1,0 +1,175 @@
+"""The recipe's learning diagnostics: one measurement per rung on held-out data, each round, and a figure.
+
+Held-out data are random trajectories collected once with their own seeds and never put in the replay
+buffer, plus the task's train and test goals. :func:`measure_rungs` runs every check of
+:mod:`deformnet_rl.diagnostics` and the closed-loop planner on train and test goals, so that a reader can
+tell which rung is broken: a NeRF no better than the background, an encoder whose distances do not rank
+shapes, an RSSM worse than copying, a reward head that does not rank states on test goals, or a planner
+no better than doing nothing.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from deformnet_rl.diagnostics import (
+    dynamics_diagnostics,
+    encoder_diagnostics,
+    nerf_diagnostics,
+    reward_diagnostics,
+)
+
+__all__ = ["collect_heldout", "goal_set", "measure_rungs", "save_rungs_figure"]
+
+_HELDOUT_KEYS = ("point_cloud", "rgb", "depth", "intrinsics", "extrinsics", "particles")
+
+
+def _raw(env):
+    """The gymnasium task env under the TorchRL wrappers."""
+    base = env.base_env if hasattr(env, "base_env") else env
+    return base._env.unwrapped
+
+
+@torch.no_grad()
+def collect_heldout(env, trajectories: int, max_steps: int, *, seed: int) -> TensorDict:
+    """``trajectories`` uniformly random episodes of ``max_steps`` steps, as a ``(B, T)`` tensordict with the
+    views, depth, clouds, particles, actions and the ``next`` frames (never stored in the replay buffer)."""
+    if trajectories < 1:
+        raise ValueError(f"diagnostics.trajectories: expected >= 1, got {trajectories}")
+    rows = []
+    for i in range(trajectories):
+        env.set_seed(seed + i)
+        td = env.rollout(max_steps, None, break_when_any_done=False, auto_reset=True)
+        keep = TensorDict({k: td[k] for k in (*_HELDOUT_KEYS, "action")}, td.batch_size)
+        keep["next"] = TensorDict({k: td["next", k] for k in _HELDOUT_KEYS}, td.batch_size)
+        rows.append(keep)
+    return torch.stack(rows)
+
+
+def goal_set(env, split: str) -> dict:
+    """The split's goals: names, fused ``point_cloud (G, N, 6)`` and ``particles`` (list of ``(P, 3)``)."""
+    raw = _raw(env)
+    names = raw.split_goal_names(split)
+    if not names:
+        raise ValueError(f"goal split {split!r} of this task has no goals")
+    fusion = env.transform[0]
+    clouds, particles = [], []
+    for name in names:
+        views = raw.goal_views(name)
+        td = TensorDict({k: torch.as_tensor(views[k]) for k in ("rgb", "depth", "intrinsics", "extrinsics")}, [])
+        clouds.append(fusion(td)["point_cloud"])
+        particles.append(views["particles"])
+    return {"names": names, "point_cloud": torch.stack(clouds), "particles": particles}
+
+
+def true_costs(env, heldout: TensorDict, goals: dict) -> np.ndarray:
+    """``(B, T, G)`` the task's cost of every held-out next state against every goal."""
+    raw = _raw(env)
+    B, T = heldout.batch_size
+    out = np.empty((B, T, len(goals["names"])))
+    for b in range(B):
+        for t in range(T):
+            p = heldout["next", "particles"][b, t].numpy()
+            for g, name in enumerate(goals["names"]):
+                out[b, t, g] = raw.goal_cost(p, name)
+    return out
+
+
+@torch.no_grad()
+def measure_rungs(cfg, encoder, renderer, world_model, heldout: TensorDict, goals: dict, costs: dict,
+                  closed_loop=None) -> dict[str, float]:
+    """Every rung's figure on held-out data (see the module docstring); flat ``{"rung/name": value}``.
+
+    Args:
+        goals: ``{"train": goal_set(...), "test": goal_set(...)}``; costs: the same keys, :func:`true_costs`.
+        closed_loop: optional callable ``split -> (mean final cost, mean No-op cost)`` of the MPC policy.
+    """
+    if heldout.numel() == 0:
+        raise ValueError("diagnostics: the held-out set is empty")
+    B, T = heldout.batch_size
+    out: dict[str, float] = {}
+    frames = heldout.reshape(-1)[: cfg.diagnostics.nerf_frames]
+    nerf = nerf_diagnostics(encoder, renderer, frames["point_cloud"], frames["rgb"], frames["depth"],
+                            frames["intrinsics"], frames["extrinsics"], [list(b) for b in cfg.env.bounds])
+    out.update({f"nerf/{k}": v for k, v in nerf.items()})
+    clouds = torch.cat([heldout["point_cloud"][:, :1], heldout["next", "point_cloud"]], dim=1)  # (B, T+1)
+    particles = torch.cat([heldout["particles"][:, :1], heldout["next", "particles"]], dim=1)
+    enc = encoder_diagnostics(encoder, clouds.reshape(B * (T + 1), *clouds.shape[2:]),
+                              particles.reshape(B * (T + 1), *particles.shape[2:]))
+    out["encoder/embedding_cd_spearman"] = enc["embedding_cd_spearman"]
+    encoder.eval()
+    embeddings = encoder(clouds.reshape(B * (T + 1), *clouds.shape[2:]))[0].reshape(B, T + 1, -1)
+    dyn = dynamics_diagnostics(world_model, embeddings, heldout["action"])
+    out.update({f"rssm/{k}": v for k, v in dyn.items()})
+    for split, goal in goals.items():
+        goal_embeddings = encoder(goal["point_cloud"])[0]
+        rew = reward_diagnostics(world_model, embeddings, heldout["action"], goal_embeddings, costs[split])
+        out[f"reward/spearman_{split}"] = rew["reward_spearman"]
+        out[f"reward/spearman_within_goal_{split}"] = rew["reward_spearman_within_goal"]
+    if closed_loop is not None:
+        for split in goals:
+            cost, noop = closed_loop(split)
+            out[f"planner/cost_{split}"], out[f"planner/noop_cost_{split}"] = cost, noop
+    return out
+
+
+def save_rungs_figure(history: list[dict], path: Path, *, logger=None, step: int = 0) -> Path:
+    """One panel per rung, each against its trivial baseline, over training rounds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rounds = list(range(len(history)))
+    get = lambda key: [h.get(key, np.nan) for h in history]  # noqa: E731
+    fig, axes = plt.subplots(1, 5, figsize=(17, 3.2))
+    ax = axes[0]
+    ax.plot(rounds, get("nerf/object_psnr"), "o-", label="NeRF, object pixels")
+    ax.plot(rounds, get("nerf/object_psnr_background"), "k--", label="background only")
+    ax2 = ax.twinx()
+    ax2.plot(rounds, get("nerf/mask_iou"), "s-", color="tab:green", label="mask IoU")
+    ax2.set_ylim(0, 1)
+    ax.set_title("1 NeRF: object PSNR (dB), mask IoU", fontsize=9)
+    ax.legend(fontsize=7, loc="lower left"), ax2.legend(fontsize=7, loc="lower right")
+    ax = axes[1]
+    ax.plot(rounds, get("encoder/embedding_cd_spearman"), "o-", label="encoder")
+    ax.axhline(0, color="k", ls="--", label="shape-blind")
+    ax.set_ylim(-1, 1)
+    ax.set_title("2 encoder: Spearman(|e_d - e_d'|, CD)", fontsize=9)
+    ax.legend(fontsize=7)
+    ax = axes[2]
+    last = history[-1]
+    ks = sorted(int(k.split("_k")[1]) for k in last if k.startswith("rssm/rssm_error_k"))
+    for r, h in enumerate(history):
+        ax.plot(ks, [h.get(f"rssm/rssm_error_k{k}", np.nan) for k in ks], "o-", label=f"RSSM round {r}")
+    ax.plot(ks, [last.get(f"rssm/copy_error_k{k}", np.nan) for k in ks], "k--", label="copy last")
+    ax.set_xlabel("k (open-loop steps)")
+    ax.set_title("3 RSSM: k-step embedding MSE", fontsize=9)
+    ax.legend(fontsize=7)
+    ax = axes[3]
+    ax.plot(rounds, get("reward/spearman_train"), "o-", label="train goals")
+    ax.plot(rounds, get("reward/spearman_test"), "s-", label="test goals")
+    ax.axhline(0, color="k", ls="--", label="uninformed")
+    ax.set_ylim(-1, 1)
+    ax.set_title("4 reward head: Spearman(r^, -cost)", fontsize=9)
+    ax.legend(fontsize=7)
+    ax = axes[4]
+    for split, marker in (("train", "o"), ("test", "s")):
+        ax.plot(rounds, get(f"planner/cost_{split}"), f"{marker}-", label=f"MPC, {split} goals")
+        ax.plot(rounds, get(f"planner/noop_cost_{split}"), f"{marker}--", color="gray", label=f"No-op, {split}")
+    ax.set_title("5 closed loop: final cost", fontsize=9)
+    ax.legend(fontsize=7)
+    for ax in axes:
+        ax.set_xlabel(ax.get_xlabel() or "round")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    if logger is not None and type(logger).__name__ == "WandbLogger":
+        import wandb
+
+        logger.experiment.log({"figures/rungs": wandb.Image(str(path))}, step=step)
+    return path
