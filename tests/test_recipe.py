@@ -71,8 +71,16 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     assert "| DeformNet |" in table and "| Random |" in table and "CD (x100)" in table
     assert "| No-op |" in table and "removed of No-op cost (CD)" in table
     assert "2 episodes, seed 1000" in table
-    stages = {"collect_random", "representation", "dynamics", "collect_mpc", "evaluate"}
-    assert set(payload["stages"]["seconds"]) == stages | {"diagnostics"} and set(payload["stages"]["peak_rss_mb"]) == stages
+    stages = {"collect_random", "representation", "dynamics", "collect_mpc", "evaluate", "diagnostics"}
+    assert set(payload["stages"]["seconds"]) == stages and set(payload["stages"]["peak_rss_mb"]) == stages
+    # one entry of learning diagnostics per training round, each rung against its baseline
+    rounds = payload["diagnostics"]
+    assert len(rounds) == 2
+    for key in ("nerf/object_psnr", "nerf/object_psnr_background", "nerf/mask_iou", "encoder/embedding_cd_spearman",
+                "rssm/rssm_error_k1", "rssm/copy_error_k1", "reward/spearman_train", "reward/spearman_test",
+                "planner/cost_train", "planner/noop_cost_test"):
+        assert all(key in r and r[key] == r[key] for r in rounds), key
+    assert (tmp_path / "diagnostics.png").stat().st_size > 10_000
     assert all(v > 0 for v in payload["stages"]["peak_rss_mb"].values())
     state = load_checkpoint(tmp_path / "checkpoint.pt")
     assert state["progress"]["round"] == 2
