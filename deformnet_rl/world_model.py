@@ -71,6 +71,13 @@ class DeformNetWorldModel(nn.Module):
         unimix (float, optional): uniform mix of the categoricals. Defaults to 0.01.
         predictor_depth (int, optional): hidden layers of the embedding and reward
             predictors. Defaults to 2.
+        action_frequencies (int, optional): positional encoding of the action in the
+            recurrent model (see :class:`CategoricalRSSMPrior`). Defaults to 0 (raw).
+        imagine_mode (str, optional): how open-loop steps draw ``z^_t`` from the prior:
+            ``"sample"`` (straight-through sample, as in training) or ``"mode"`` (the
+            most likely class of each categorical, straight-through on the
+            probabilities). With ``"mode"`` two candidate actions are compared
+            without sampling noise in their predicted rewards. Defaults to ``"sample"``.
 
     Attributes:
         prior (CategoricalRSSMPrior): recurrent model + transition predictor.
@@ -108,8 +115,13 @@ class DeformNetWorldModel(nn.Module):
         num_classes: int = 32,
         unimix: float = 0.01,
         predictor_depth: int = 2,
+        action_frequencies: int = 0,
+        imagine_mode: str = "sample",
     ):
         super().__init__()
+        if imagine_mode not in ("sample", "mode"):
+            raise ValueError(f"imagine_mode: expected 'sample' or 'mode', got {imagine_mode!r}")
+        self.imagine_mode = imagine_mode
         for name, value in (("embedding_dim", embedding_dim), ("action_dim", action_dim)):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {value!r}")
@@ -128,6 +140,7 @@ class DeformNetWorldModel(nn.Module):
             num_categoricals=num_categoricals,
             num_classes=num_classes,
             unimix=unimix,
+            action_frequencies=action_frequencies,
         )
         self.posterior = RSSMPosteriorV3(
             hidden_dim=hidden_dim,
@@ -212,6 +225,14 @@ class DeformNetWorldModel(nn.Module):
         logits, state = self.posterior(belief, embedding)
         return logits, state, belief
 
+    @staticmethod
+    def prior_mode(logits: torch.Tensor) -> torch.Tensor:
+        """The most likely class of each categorical of ``logits (..., C, K)`` as a flat one-hot state,
+        with straight-through gradients on the probabilities."""
+        probs = torch.softmax(logits, dim=-1)
+        mode = torch.nn.functional.one_hot(probs.argmax(-1), probs.shape[-1]).to(probs)
+        return (mode + probs - probs.detach()).flatten(-2)
+
     def imagine_step(
         self, state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor, goal_embedding: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -222,7 +243,11 @@ class DeformNetWorldModel(nn.Module):
         Returns:
             state ``(..., state_dim)``, belief ``(..., belief_dim)``, reward ``(..., 1)``.
         """
-        _, state, belief = self.prior(state, belief, action)
+        if self.imagine_mode == "mode":
+            logits, belief = self.prior._belief_and_logits(state, belief, action)
+            state = self.prior_mode(logits)
+        else:
+            _, state, belief = self.prior(state, belief, action)
         reward = self.reward_predictor(belief, state, goal_embedding)
         return state, belief, reward
 

@@ -104,8 +104,8 @@ def ray_box_intersection(origins, directions, lo, hi, near: float = 0.0, far: fl
     Examples:
         >>> o = torch.tensor([[0.0, 0.0, -1.0], [2.0, 2.0, -1.0]]); d = torch.tensor([[0.0, 0.0, 1.0]] * 2)
         >>> t0, t1 = ray_box_intersection(o, d, torch.tensor([-0.5] * 3), torch.tensor([0.5] * 3))
-        >>> t0.tolist(), t1.tolist()
-        ([0.5, 0.0], [1.5, 0.0])
+        >>> t0[0].item(), t1[0].item(), (t1 - t0)[1].item()  # the second ray misses: an empty interval
+        (0.5, 1.5, 0.0)
     """
     lo = torch.as_tensor(lo, dtype=origins.dtype, device=origins.device)
     hi = torch.as_tensor(hi, dtype=origins.dtype, device=origins.device)

@@ -53,6 +53,12 @@ class CategoricalRSSMPrior(RSSMPriorV3):
         unimix (float, optional): fraction of uniform probability mixed into the
             categorical before sampling, which keeps every class reachable and
             the KL finite. Defaults to 0.01 (DreamerV3).
+        action_frequencies (int, optional): ``L > 0`` feeds the action to the
+            recurrent model as ``[a, sin(2^k pi a), cos(2^k pi a)]_{k < L}`` (NeRF's
+            positional encoding) instead of raw: the tasks' actions are positions
+            (where to pinch or poke) whose effect on the shape is far from linear,
+            and two raw numbers next to the 1024-d one-hot state barely move the
+            first layer. Defaults to 0 (raw, as in DreamerV3).
 
     Inputs:
         state: ``(..., num_categoricals * num_classes)`` float, ``z_{t-1}``.
@@ -83,26 +89,40 @@ class CategoricalRSSMPrior(RSSMPriorV3):
         num_classes: int = 32,
         unimix: float = 0.01,
         device: torch.device | str | None = None,
+        action_frequencies: int = 0,
     ):
         if action_dim < 1:
             raise ValueError(f"action_dim: expected a positive integer, got {action_dim}")
+        if action_frequencies < 0:
+            raise ValueError(f"action_frequencies: expected >= 0, got {action_frequencies}")
         super().__init__(
             action_shape=(action_dim,),
             hidden_dim=hidden_dim,
             rnn_hidden_dim=belief_dim,
             num_categoricals=num_categoricals,
             num_classes=num_classes,
-            action_dim=action_dim,
+            action_dim=action_dim * (1 + 2 * action_frequencies),
             unimix=unimix,
             device=device,
         )
+        self.action_frequencies = action_frequencies
         self.action_dim = action_dim
         self.belief_dim = belief_dim
         self.state_dim = num_categoricals * num_classes
 
+    def encode_action(self, action: torch.Tensor) -> torch.Tensor:
+        """The action as the recurrent model reads it (see ``action_frequencies``)."""
+        if self.action_frequencies == 0:
+            return action
+        scales = torch.pi * 2.0 ** torch.arange(self.action_frequencies, device=action.device, dtype=action.dtype)
+        angles = (action[..., None] * scales).flatten(-2)
+        return torch.cat([action, torch.sin(angles), torch.cos(angles)], dim=-1)
+
     def _update_belief(self, state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         # The GRU cell rejects >2-D input; flattening keeps one code path for
         # filtering (batch, time), planning (batch, candidates) and acting.
+        if action.shape[-1] == self.action_dim:
+            action = self.encode_action(action.to(belief.dtype))
         batch_shape = belief.shape[:-1]
         if len(batch_shape) == 1:
             return super()._update_belief(state, belief, action)

@@ -50,6 +50,14 @@ class DeformNetDynamicsLoss(LossModule):
             Defaults to 1.0 (DreamerV3); 0 disables it.
         lambda_embedding, lambda_reward, lambda_kl (float, optional): term
             weights. Default to 1.0 (eq. (4) weighs them equally).
+        lambda_prior (float, optional): weight of the one-step *prior* prediction
+            terms: the same embedding error and reward NLL, but from the prior's
+            most likely state ``z^_{t+1}`` (what planning imagines) instead of the
+            posterior's. Eq. (4) trains the embedding and reward heads only on
+            posterior states and the prior only through the KL, so a prior that
+            ignores the action costs little; this term is the one-step case of
+            PlaNet's latent overshooting, on the quantities a planner ranks actions
+            by. Reported as ``loss_prior``. Defaults to 0.0 (eq. (4) as written).
         slice_len (int, optional): length of the slices when the input is the
             flat ``(batch * time,)`` sample of a ``SliceSampler``; the loss then
             reshapes it to ``(batch, time)``. Defaults to ``None`` (input must
@@ -115,6 +123,7 @@ class DeformNetDynamicsLoss(LossModule):
         lambda_embedding: float = 1.0,
         lambda_reward: float = 1.0,
         lambda_kl: float = 1.0,
+        lambda_prior: float = 0.0,
         slice_len: int | None = None,
     ):
         super().__init__()
@@ -132,6 +141,9 @@ class DeformNetDynamicsLoss(LossModule):
         self.lambda_embedding = lambda_embedding
         self.lambda_reward = lambda_reward
         self.lambda_kl = lambda_kl
+        if lambda_prior < 0:
+            raise ValueError(f"lambda_prior: expected a value >= 0, got {lambda_prior}")
+        self.lambda_prior = lambda_prior
         self.slice_len = slice_len
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -214,8 +226,18 @@ class DeformNetDynamicsLoss(LossModule):
         def sum_time_mean_batch(value: torch.Tensor) -> torch.Tensor:
             return value.sum(-1).mean()
 
+        extra = {}
+        if self.lambda_prior > 0:
+            prior_state = model.prior_mode(out.get(("next", "prior_logits")))
+            prior_embedding_error = (model.embedding_predictor(next_belief, prior_state) - target_embedding).pow(2).sum(-1)
+            prior_reward_error = model.reward_predictor(next_belief, prior_state, goal) - reward
+            prior_terms = prior_embedding_error + 0.5 * prior_reward_error.pow(2).squeeze(-1)
+            extra["loss_prior"] = self.lambda_prior * sum_time_mean_batch(prior_terms)
+            extra["prior_reward_mae"] = prior_reward_error.detach().abs().mean()
+
         return TensorDict(
             {
+                **extra,
                 "loss_embedding": self.lambda_embedding * sum_time_mean_batch(embedding_error),
                 "loss_reward": self.lambda_reward * sum_time_mean_batch(reward_nll),
                 "loss_kl": self.lambda_kl * sum_time_mean_batch(kl_balanced),

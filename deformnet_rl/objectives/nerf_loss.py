@@ -111,6 +111,12 @@ class NeRFLoss(LossModule):
             ``depth``, pixels whose depth return falls outside it (table, walls, sky) get the renderer's
             background color as their target, so the field models the object over a plain background
             instead of spending itself on the table; :func:`object_mask` marks the object pixels.
+        depth_weight: weight of the depth and mask terms (needs ``workspace_bounds`` and ``depth``):
+            ``loss_depth`` = mean over the drawn object rays of ``((rendered depth - depth) / depth_unit)^2``
+            plus the mean over all drawn rays of ``(opacity - object mask)^2``. A uniformly colored body
+            shows a dent only through shading, a weak signal for the color loss; the depth of every object
+            pixel is measured anyway (depth-supervised NeRF, Deng et al. 2022). 0 disables it.
+        depth_unit: metres per unit of the depth error (1 cm: a 1 cm error costs 1).
         object_ray_fraction: share of the rays drawn among the object pixels (the rest uniformly among the
             pixels whose ray crosses the renderer's box, or all pixels). The object covers a few percent of
             the pixels: uniform rays would barely see it. Needs ``workspace_bounds``.
@@ -174,8 +180,14 @@ class NeRFLoss(LossModule):
     default_keys = _AcceptedKeys
 
     def __init__(self, encoder: nn.Module, renderer: NeRFRenderer, *, num_rays: int = 1024,
-                 principal_point_tolerance: float = 0.25, workspace_bounds=None, object_ray_fraction: float = 0.0):
+                 principal_point_tolerance: float = 0.25, workspace_bounds=None, object_ray_fraction: float = 0.0,
+                 depth_weight: float = 0.0, depth_unit: float = 0.01):
         super().__init__()
+        if depth_weight < 0 or depth_unit <= 0:
+            raise ValueError(f"expected depth_weight >= 0 and depth_unit > 0, got {depth_weight}, {depth_unit}")
+        if depth_weight > 0 and workspace_bounds is None:
+            raise ValueError("depth_weight > 0 needs workspace_bounds (the box that defines object pixels)")
+        self.depth_weight, self.depth_unit = float(depth_weight), float(depth_unit)
         if num_rays < 1:
             raise ValueError(f"num_rays: expected >= 1, got {num_rays}")
         if not 0.0 <= object_ray_fraction <= 1.0:
@@ -252,7 +264,7 @@ class NeRFLoss(LossModule):
         origins, directions, depth_scale = rays_through_pixels(K, T, uv)  # (B, V, H*W, *)
         origins, directions = origins.reshape(B, V * H * W, 3), directions.reshape(B, V * H * W, 3)
         depth_scale = depth_scale.reshape(B, V * H * W)
-        mask = None
+        mask = depth = None
         if self.workspace_bounds is not None and keys.depth in tensordict.keys(True):
             depth = tensordict.get(keys.depth).to(rgb.dtype).reshape(B, V * H * W)
             mask = object_mask(depth, origins, directions, depth_scale, self.workspace_bounds)
@@ -269,6 +281,12 @@ class NeRFLoss(LossModule):
         result = {"loss_rec": mse}
         if "rgb_coarse" in out:
             result["loss_rec_coarse"] = (out["rgb_coarse"] - target).pow(2).mean()
+        if self.depth_weight > 0 and mask is not None:
+            ray_mask = mask[obs, pixel]
+            depth_error = ((out["depth"] - depth[obs, pixel]) / self.depth_unit).pow(2)
+            depth_term = (depth_error * ray_mask).sum() / ray_mask.sum().clamp_min(1)
+            mask_term = (out["opacity"] - ray_mask.to(out["opacity"].dtype)).pow(2).mean()
+            result["loss_depth"] = self.depth_weight * (depth_term + mask_term)
         result["psnr"] = -10.0 * torch.log10(mse.detach().clamp_min(1e-10))
         result["opacity"] = out["opacity"].detach().mean()
         if mask is not None:

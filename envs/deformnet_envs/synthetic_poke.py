@@ -21,11 +21,12 @@ import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
+from torch import nn
 
 from deformnet_rl.metrics import chamfer_distance, d2cd, earth_movers_distance, soft_iou
 from deformnet_rl.synthetic import Light, Sphere, render_rgbd, ring_cameras
 
-__all__ = ["SyntheticPokeEnv"]
+__all__ = ["SyntheticPokeEnv", "SyntheticPokeDynamics", "poke"]
 
 _SPACING = 0.008  # particle spacing, metres
 _BLOCK = (8, 8, 3)  # particles per axis: a 6.4 x 6.4 x 2.4 cm slab
@@ -43,6 +44,44 @@ _GOALS = {
     "front": [[0.0, -0.6]],
 }
 _TEST_GOALS = ("line", "front")
+
+
+def poke(particles: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """The poke rule on ``particles (..., P, 3)`` for actions ``(..., 2)`` in [-1, 1]: the particles under
+    the round tip sink by the dent depth (less towards the rim) and a ring around it is pushed outward."""
+    p = particles.clone()
+    centre = action[..., None, :].to(p.dtype) * _REACH
+    rel = p[..., :2] - centre
+    r = rel.norm(dim=-1)
+    falloff = (1.0 - r / _TIP_RADIUS).clamp(0.0, 1.0)
+    z = (p[..., 2] - _DENT * falloff).clamp_min(_SPACING / 2)
+    outward = rel / r.clamp_min(1e-9)[..., None]
+    ring = torch.exp(-((r - _TIP_RADIUS) / (0.5 * _TIP_RADIUS)) ** 2)
+    xy = p[..., :2] + (0.3 * _DENT * ring)[..., None] * outward
+    return torch.cat([xy, z[..., None]], dim=-1)
+
+
+class SyntheticPokeDynamics(nn.Module):
+    """The true SyntheticPoke step as a model for planners (the ``sim_oracle`` upper bound).
+
+    ``forward(observation (*B, 2 * P * 3), action (*B, 2)) -> (next_observation, reward (*B, 1))`` where the
+    observation is the particles and the goal particles, flattened and concatenated, and the reward is the
+    negative Chamfer distance (metres) to the goal, exactly the env's reward.
+    """
+
+    def __init__(self, num_particles: int):
+        super().__init__()
+        self.num_particles = int(num_particles)
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor):
+        P = self.num_particles
+        batch = observation.shape[:-1]
+        particles = observation[..., : P * 3].reshape(*batch, P, 3)
+        goal = observation[..., P * 3:].reshape(*batch, P, 3)
+        nxt = poke(particles, action.clamp(-1.0, 1.0))
+        d = torch.cdist(nxt, goal)
+        cd = d.amin(-1).mean(-1) + d.amin(-2).mean(-1)
+        return torch.cat([nxt.reshape(*batch, P * 3), observation[..., P * 3:]], dim=-1), -cd[..., None]
 
 
 class SyntheticPokeEnv(gym.Env):
@@ -115,17 +154,13 @@ class SyntheticPokeEnv(gym.Env):
     # -- the "physics" ------------------------------------------------------------------------------------
     @staticmethod
     def _poke(particles: np.ndarray, action: np.ndarray) -> np.ndarray:
-        # Particles under the tip sink by the dent depth (less towards the rim) and are pushed outward.
-        p = particles.copy()
-        centre = np.asarray(action, dtype=np.float64) * _REACH
-        rel = p[:, :2] - centre
-        r = np.linalg.norm(rel, axis=1)
-        falloff = np.clip(1.0 - r / _TIP_RADIUS, 0.0, 1.0)
-        p[:, 2] = np.maximum(p[:, 2] - _DENT * falloff, _SPACING / 2)
-        outward = rel / np.maximum(r, 1e-9)[:, None]
-        ring = np.exp(-((r - _TIP_RADIUS) / (0.5 * _TIP_RADIUS)) ** 2)
-        p[:, :2] += (0.3 * _DENT * ring)[:, None] * outward
-        return p.astype(np.float32)
+        out = poke(torch.from_numpy(np.asarray(particles, dtype=np.float64)),
+                   torch.from_numpy(np.asarray(action, dtype=np.float64)))
+        return out.numpy().astype(np.float32)
+
+    def oracle_dynamics(self) -> nn.Module:
+        """The true task as a batched, differentiable model for planners: see :class:`SyntheticPokeDynamics`."""
+        return SyntheticPokeDynamics(len(self._initial))
 
     def _make_goal(self, script):
         particles = self._initial.copy()

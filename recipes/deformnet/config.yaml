@@ -11,7 +11,7 @@ seed: 0
 device: cpu              # torch device for the models; the simulator's is env.sim_device
 output_dir: results/${run_name}
 resume: false            # continue from output_dir/checkpoint.pt (after a crash or kill)
-planner: icem            # icem | cem | mppi | random (all plan on the same world model)
+planner: icem            # icem | cem | mppi | random | sim_oracle (iCEM on the true simulator, synthetic_poke)
 
 task:
   name: ???              # set by task/<name>.yaml
@@ -54,6 +54,7 @@ representation:
   clip_to_workspace: true    # integrate each ray only inside env.bounds (the field is empty outside)
   mask_background: true      # pixels whose depth falls outside env.bounds are supervised as background
   object_ray_fraction: 0.5   # share of rays drawn through object pixels (needs mask_background)
+  depth_weight: 0.0          # depth + mask supervision of the renders (needs mask_background; 0: off)
   train_on_next: true        # also train on the ("next", ...) frame of each transition (the last frame)
   log_every: 50
 
@@ -72,6 +73,8 @@ dynamics:
   reward_scale: 100.0         # rewards (negative costs, metres) x this: unit-variance NLL then fits cm
   relabel_fraction: 0.5      # share of sequences whose goal is a stored state (hindsight; CD tasks only)
   relabel_goals: 64          # size of the pool of stored states used as relabeled goals
+  action_frequencies: 0      # positional encoding of the action in the recurrent model (0: raw)
+  lambda_prior: 0.0          # weight of one-step prior predictions of embedding and reward (0: eq. 4 only)
   log_every: 50
 
 planning:
@@ -82,12 +85,14 @@ planning:
   gradient_steps: 2          # iCEM gradient refinement (0: off)
   return_threshold: null     # stop planning early once the predicted return exceeds it
   objective: sum             # sum: summed predicted rewards | terminal: cost of the final state (eq. 1)
+  imagine_mode: sample       # sample: prior samples as in training | mode: most likely prior state
 
 evaluation:
   episodes: 2                # closed-loop episodes on the test goals (paper: 100 trajectories)
   goal_split: test
   video: true
   compare_random: true       # also evaluate a uniform random policy on the same goals and seeds
+  compare_oracle: true       # and iCEM on the true simulator where the task has a cheap model (synthetic_poke)
 
 diagnostics:                 # per-round checks of every rung on held-out data (rungs.py)
   enabled: true

@@ -239,12 +239,12 @@ def main(cfg: DictConfig) -> dict:
             for _ in range(n_rep):
                 losses = nerf_loss(nerf_frames(frames.sample(), cfg.representation.train_on_next))
                 rep_optim.zero_grad()
-                losses["loss_rec"].backward()
+                sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
                 rep_optim.step()
                 progress["rep_updates"] += 1
                 bar.update(1)
                 if progress["rep_updates"] % cfg.representation.log_every == 0:
-                    log_scalars(logger, {"representation/loss_rec": float(losses["loss_rec"]),
+                    log_scalars(logger, {"representation/loss_rec": float(losses["loss_rec"].detach()),
                                          "representation/psnr": float(losses["psnr"])}, progress["rep_updates"])
                     bar.set_postfix(psnr=f"{float(losses['psnr']):.1f}")
             mark("representation", t0)
@@ -259,7 +259,7 @@ def main(cfg: DictConfig) -> dict:
                 batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg.dynamics.reward_scale)
                 batch = relabeler(batch)
                 losses = dynamics_loss(batch)
-                total = losses["loss_embedding"] + losses["loss_reward"] + losses["loss_kl"]
+                total = sum(v for k, v in losses.items() if k.startswith("loss_"))
                 dyn_optim.zero_grad()
                 total.backward()
                 torch.nn.utils.clip_grad_norm_(world_model.parameters(), 100.0)

@@ -94,11 +94,12 @@ def validate_config(cfg: DictConfig) -> None:
         sections = sorted({k.split(".")[0] for k in known})
         raise ValueError(f"unknown config key(s) {unknown}; known sections are {sections} (see config.yaml)")
     choices = {
-        "planner": ("icem", "cem", "mppi", "random"),
+        "planner": ("icem", "cem", "mppi", "random", "sim_oracle"),
         "logger.backend": ("wandb", "csv", "none"),
         "logger.mode": ("offline", "online"),
         "evaluation.goal_split": ("train", "test", "all"),
         "planning.objective": ("sum", "terminal"),
+        "planning.imagine_mode": ("sample", "mode"),
     }
     for key, allowed in choices.items():
         value = OmegaConf.select(cfg, key)
@@ -203,6 +204,7 @@ def make_world_model(cfg: DictConfig, encoder: PointNetEncoder, env) -> DeformNe
     return DeformNetWorldModel(
         embedding_dim=encoder.embedding_dim, action_dim=action_dim, belief_dim=d.belief_dim,
         hidden_dim=d.hidden_dim, num_categoricals=d.num_categoricals, num_classes=d.num_classes,
+        action_frequencies=d.action_frequencies, imagine_mode=cfg.planning.imagine_mode,
     ).to(cfg.device)
 
 
@@ -210,9 +212,10 @@ def make_losses(cfg: DictConfig, encoder, renderer, world_model) -> tuple[NeRFLo
     r = cfg.representation
     nerf_loss = NeRFLoss(encoder, renderer, num_rays=r.num_rays,
                          workspace_bounds=[list(map(float, b)) for b in cfg.env.bounds] if r.mask_background else None,
-                         object_ray_fraction=r.object_ray_fraction if r.mask_background else 0.0)
+                         object_ray_fraction=r.object_ray_fraction if r.mask_background else 0.0,
+                         depth_weight=r.depth_weight if r.mask_background else 0.0)
     dynamics_loss = DeformNetDynamicsLoss(world_model, kl_alpha=cfg.dynamics.kl_alpha,
-                                          free_nats=cfg.dynamics.free_nats)
+                                          free_nats=cfg.dynamics.free_nats, lambda_prior=cfg.dynamics.lambda_prior)
     return nerf_loss, dynamics_loss
 
 
@@ -234,8 +237,33 @@ def make_planner(cfg: DictConfig, world_model: DeformNetWorldModel, action_spec)
     return None
 
 
+def make_oracle_policy(cfg: DictConfig, env, *, required: bool = True):
+    """iCEM with the planning settings of ``cfg`` on the task's true simulator (``planner=sim_oracle``).
+
+    Only tasks whose env offers a cheap batched model (``oracle_dynamics()``: SyntheticPoke) have one; on
+    the Genesis tasks a sim oracle would step a copy of the scene per candidate, which
+    ``benchmarks/learning.py`` leaves out on this CPU. Returns ``None`` when ``required`` is false and the task
+    has none.
+    """
+    from deformnet_rl.planners.oracle import SimOraclePolicy
+
+    base = env.base_env if hasattr(env, "base_env") else env
+    raw = base._env.unwrapped
+    if not hasattr(raw, "oracle_dynamics"):
+        if required:
+            raise ValueError(f"planner=sim_oracle: task {cfg.task.name!r} has no cheap simulator model "
+                             "(only synthetic_poke has one)")
+        return None
+    p = cfg.planning
+    return SimOraclePolicy(raw.oracle_dynamics(), env.action_spec, planning_horizon=p.horizon,
+                           optim_steps=p.optim_steps, num_candidates=p.num_candidates, top_k=p.top_k,
+                           grad_steps=p.gradient_steps, seed=cfg.seed)
+
+
 def make_policy(cfg: DictConfig, encoder, world_model, env):
     """The MPC policy for the configured planner, or ``None`` (random actions) for ``planner=random``."""
+    if cfg.planner == "sim_oracle":
+        return make_oracle_policy(cfg, env)
     planner = make_planner(cfg, world_model, env.action_spec)
     if planner is None:
         return None

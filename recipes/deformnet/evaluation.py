@@ -9,7 +9,7 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from tqdm.auto import tqdm
 
-from deformnet_recipes.deformnet.deformnet_utils import ENV_METRICS, make_policy
+from deformnet_recipes.deformnet.deformnet_utils import ENV_METRICS, make_oracle_policy, make_policy
 from deformnet_rl.scoring import cost_of, cost_reduction, results_table, summarise
 
 __all__ = ["check_same_start_states", "compare_methods", "evaluate_checkpoint", "evaluate_policy", "noop_episodes",
@@ -28,10 +28,12 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
         ``success``, ``unstable``, ``actions``) and at its start state (``start_<metric>``,
         ``start_success``), and per episode the ``(T+1, V, H, W, 3)`` views and the goal's views.
     """
-    run_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if policy is not None else env
+    stateful = policy is not None and hasattr(policy, "make_tensordict_primer")
+    run_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if stateful else env
     results, trajectories = [], []
     for i in tqdm(range(episodes), desc=desc, unit="episode"):
         run_env.set_seed(seed + i)
+        torch.manual_seed(seed + i)  # the random policy samples the action spec from torch's global generator
         td = run_env.rollout(max_steps, policy, break_when_any_done=True, auto_reset=True)
         last, first = td[-1]["next"], td[0]
         row = {name: float(last[name]) for name in ENV_METRICS}
@@ -92,6 +94,10 @@ def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: P
     methods = {label: make_policy(cfg, encoder, world_model, env)}
     if cfg.evaluation.compare_random and cfg.planner != "random":
         methods["Random"] = None
+    if cfg.evaluation.compare_oracle and cfg.planner != "sim_oracle":
+        oracle = make_oracle_policy(cfg, env, required=False)
+        if oracle is not None:
+            methods["Oracle (iCEM on the true simulator)"] = oracle
     seed, metrics = cfg.seed + 1000, list(cfg.task.metrics)
     evaluated = {}
     for name, policy in methods.items():

@@ -1,0 +1,25 @@
+"""The chain learns: on SyntheticPoke the recipe's defaults beat doing nothing (slow: a few minutes)."""
+import json
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_module
+
+from deformnet_recipes.deformnet import deformnet
+
+
+@pytest.mark.slow
+def test_deformnet_beats_noop_on_synthetic_poke_test_goals(tmp_path):
+    with initialize_config_module(config_module="deformnet_recipes.deformnet", version_base="1.3"):
+        cfg = compose(config_name="config", overrides=["task=synthetic_poke", "seed=0", "logger.backend=none",
+                                                      f"output_dir={tmp_path}"])
+    results = deformnet.main(cfg)
+    deformnet_cd = np.mean([e["chamfer_distance"] for e in results["DeformNet"]["episodes"]])
+    noop_cd = np.mean([e["chamfer_distance"] for e in results["No-op"]["episodes"]])
+    assert len(results["No-op"]["episodes"]) >= 20
+    assert deformnet_cd < noop_cd, f"DeformNet CD {deformnet_cd:.5f} m is not below No-op's {noop_cd:.5f} m"
+    assert results["DeformNet"]["reduction"]["low"] > 0, results["DeformNet"]["reduction"]
+    diagnostics = json.loads((tmp_path / "metrics.json").read_text())["diagnostics"][-1]
+    # the rungs under it: the NeRF sees the object, the reward head ranks states on the test goals
+    assert diagnostics["nerf/object_psnr"] > diagnostics["nerf/object_psnr_background"]
+    assert diagnostics["reward/spearman_test"] > 0.3

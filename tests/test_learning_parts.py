@@ -1,0 +1,198 @@
+"""The parts added to make the chain learn: box-clipped rays, masked and depth-supervised NeRF loss,
+standardised embeddings, hindsight goal relabeling, the terminal objective, action encoding, the prior
+prediction loss, the diagnostics and the sim oracle."""
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+
+from deformnet_rl.cameras import intrinsics_from_fov, look_at
+from deformnet_rl.diagnostics import dynamics_diagnostics, encoder_diagnostics, nerf_diagnostics, reward_diagnostics
+from deformnet_rl.modules import ConditionalNeRF, NeRFRenderer, PointNetEncoder
+from deformnet_rl.modules.rendering import ray_box_intersection, sample_stratified
+from deformnet_rl.objectives.dynamics_loss import DeformNetDynamicsLoss
+from deformnet_rl.objectives.nerf_loss import NeRFLoss, object_mask
+from deformnet_rl.relabeling import GoalRelabeler
+from deformnet_rl.world_model import DeformNetLatentEnv, DeformNetWorldModel
+
+BOX = [[-0.05, -0.05, -0.05], [0.05, 0.05, 0.05]]
+
+
+def _views(B=2, V=2, R=12):
+    eyes = torch.tensor([[0.3, 0.0, 0.2], [-0.3, 0.0, 0.2]])[:V]
+    T = look_at(eyes, torch.zeros(V, 3)).expand(B, V, 4, 4)
+    K = intrinsics_from_fov(0.8, R, R).expand(B, V, 3, 3)
+    rgb = torch.randint(0, 256, (B, V, R, R, 3), dtype=torch.uint8)
+    depth = torch.full((B, V, R, R, 1), 0.36)  # ~ the box centre along the optical axis
+    depth[..., : R // 2, :, :] = 0.0  # no return on the upper half
+    return rgb, depth, K, T
+
+
+def test_ray_box_intersection_clips_to_the_box_and_empties_missing_rays():
+    o = torch.tensor([[0.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
+    d = torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
+    t0, t1 = ray_box_intersection(o, d, torch.tensor(BOX[0]), torch.tensor(BOX[1]))
+    assert float(t0[0]) == pytest.approx(0.95) and float(t1[0]) == pytest.approx(1.05)
+    assert float(t1[1] - t0[1]) == 0.0  # misses the box: an empty interval
+    t = sample_stratified(t0, t1, (2,), 8, perturb=True)
+    assert bool(((t >= 0.95 - 1e-6) & (t <= 1.05 + 1e-6))[0].all()) and float(t[1].max() - t[1].min()) == 0.0
+
+
+def test_a_renderer_with_bounds_shows_the_background_on_rays_that_miss_the_box():
+    field = ConditionalNeRF(hidden_dim=16, feature_dim=16, color_hidden_dim=8, num_density_layers=1)
+    renderer = NeRFRenderer(field, near=0.0, far=2.0, num_samples=8, bounds=BOX,
+                            background_color=(0.2, 0.4, 0.6)).eval()
+    o = torch.tensor([[1.0, 1.0, 1.0]]); d = torch.tensor([[0.0, 0.0, -1.0]])
+    out = renderer(o, d, torch.zeros(1, 64), torch.zeros(1, 16))
+    assert float(out["opacity"]) == 0.0 and out["rgb"][0].tolist() == pytest.approx([0.2, 0.4, 0.6])
+    with pytest.raises(ValueError, match="bounds"):
+        NeRFRenderer(field, bounds=[[0, 0, 0], [0, 1, 1]])
+
+
+def test_object_mask_marks_pixels_whose_depth_lands_in_the_box():
+    rgb, depth, K, T = _views(B=1)
+    from deformnet_rl.cameras import pixel_coordinates
+    from deformnet_rl.modules.rendering import rays_through_pixels
+
+    uv = pixel_coordinates(12, 12).reshape(-1, 2)
+    o, d, s = rays_through_pixels(K[0], T[0], uv)
+    mask = object_mask(depth[0].reshape(2, -1), o, d, s, BOX)
+    assert not bool(mask.reshape(2, 12, 12)[:, :6].any())  # no depth return
+    assert bool(mask.reshape(2, 12, 12)[:, 6:].any())
+
+
+def test_nerf_loss_masks_the_background_and_supervises_depth():
+    rgb, depth, K, T = _views()
+    encoder = PointNetEncoder(point_dims=(16, 32), head_dims=(16,))
+    field = ConditionalNeRF(hidden_dim=16, feature_dim=16, color_hidden_dim=8, num_density_layers=1)
+    renderer = NeRFRenderer(field, near=0.1, far=0.8, num_samples=8, bounds=BOX)
+    loss = NeRFLoss(encoder, renderer, num_rays=64, workspace_bounds=BOX, object_ray_fraction=1.0,
+                    depth_weight=1.0)
+    td = TensorDict(point_cloud=torch.rand(2, 50, 6) * 0.05, rgb=rgb, depth=depth, intrinsics=K, extrinsics=T,
+                    batch_size=[2])
+    out = loss(td)
+    assert {"loss_rec", "loss_depth", "object_fraction"} <= set(out.keys())
+    assert 0 < float(out["object_fraction"]) < 0.5
+    (out["loss_rec"] + out["loss_depth"]).backward()
+    with pytest.raises(ValueError, match="workspace_bounds"):
+        NeRFLoss(encoder, renderer, object_ray_fraction=0.5)
+    with pytest.raises(ValueError, match="object_ray_fraction"):
+        NeRFLoss(encoder, renderer, workspace_bounds=BOX, object_ray_fraction=1.5)
+
+
+def test_embedding_standardisation_gives_unit_rms_deviation_and_round_trips_the_latents():
+    encoder = PointNetEncoder(point_dims=(16, 32), head_dims=(16,)).eval()
+    clouds = torch.rand(8, 40, 6)
+    encoder.fit_embedding_normalization(clouds)
+    embedding, e_d, e_a = encoder(clouds)
+    assert float(embedding.mean(0).abs().max()) < 1e-4
+    assert float(embedding.pow(2).mean().sqrt()) == pytest.approx(1.0, rel=1e-3)
+    d, a = encoder.latents_from_embedding(embedding)
+    assert torch.allclose(d, e_d, atol=1e-5) and torch.allclose(a, e_a, atol=1e-5)
+    with pytest.raises(ValueError, match="B >= 2"):
+        encoder.fit_embedding_normalization(clouds[:1])
+
+
+def test_goal_relabeler_rewrites_goal_and_reward_from_the_cost_matrix():
+    relabel = GoalRelabeler(fraction=1.0, reward_scale=100.0, seed=0)
+    goals = torch.eye(3)
+    costs = torch.tensor([[0.01, 0.02, 0.03], [0.04, 0.05, 0.06]])
+    relabel.set_pool(goals, costs)
+    batch = TensorDict({"frame_index": torch.tensor([[0, 1], [1, 0]]), "goal_embedding": torch.zeros(2, 2, 3),
+                        "next": {"reward": torch.zeros(2, 2, 1)}}, [2, 2])
+    out = relabel(batch)
+    for b in range(2):
+        g = int(out["goal_embedding"][b, 0].argmax())
+        assert torch.equal(out["goal_embedding"][b, 1], goals[g])
+        expected = -costs[batch["frame_index"][b], g] * 100.0
+        assert torch.allclose(out["next", "reward"][b, :, 0], expected)
+    with pytest.raises(ValueError, match="frame_index"):
+        relabel(TensorDict({"goal_embedding": torch.zeros(1, 2, 3), "next": {"reward": torch.zeros(1, 2, 1)}},
+                           [1, 2]))
+    with pytest.raises(ValueError, match="beyond"):
+        relabel(TensorDict({"frame_index": torch.tensor([[5, 6]]), "goal_embedding": torch.zeros(1, 2, 3),
+                            "next": {"reward": torch.zeros(1, 2, 1)}}, [1, 2]))
+    with pytest.raises(ValueError, match="fraction"):
+        GoalRelabeler(fraction=2.0)
+
+
+def _wm(**kwargs):
+    torch.manual_seed(0)
+    return DeformNetWorldModel(embedding_dim=6, action_dim=2, belief_dim=8, hidden_dim=16, num_categoricals=4,
+                               num_classes=4, **kwargs)
+
+
+def test_terminal_objective_sums_to_the_final_reward_minus_the_start_reward():
+    wm = _wm(imagine_mode="mode")
+    latent = TensorDict({"state": torch.zeros(3, 16), "belief": torch.zeros(3, 8), "goal_embedding": torch.randn(3, 6)},
+                        [3])
+    actions = torch.rand(3, 4, 2) * 2 - 1
+    summed = DeformNetLatentEnv(wm, Bounded(-1.0, 1.0, shape=(2,)), objective="sum")
+    terminal = DeformNetLatentEnv(wm, Bounded(-1.0, 1.0, shape=(2,)), objective="terminal")
+    policy = lambda t: lambda td: td.set("action", actions[:, next(t)])  # noqa: E731
+    r_sum = summed.rollout(4, policy(iter(range(4))), tensordict=latent.clone(), auto_reset=False)["next", "reward"]
+    r_term = terminal.rollout(4, policy(iter(range(4))), tensordict=latent.clone(), auto_reset=False)["next", "reward"]
+    start = wm.reward_predictor(latent["belief"], latent["state"], latent["goal_embedding"])
+    assert torch.allclose(r_term.sum(1), r_sum[:, -1] - start, atol=1e-5)
+    with pytest.raises(ValueError, match="objective"):
+        DeformNetLatentEnv(wm, Bounded(-1.0, 1.0, shape=(2,)), objective="final")
+
+
+def test_action_encoding_widens_the_recurrent_input_and_keeps_the_interface():
+    wm = _wm(action_frequencies=3)
+    assert wm.prior.encode_action(torch.zeros(5, 2)).shape == (5, 2 * 7)
+    data = TensorDict({"embedding": torch.randn(2, 3, 6), "action": torch.rand(2, 3, 2),
+                       "goal_embedding": torch.randn(2, 3, 6),
+                       "next": {"embedding": torch.randn(2, 3, 6), "reward": -torch.rand(2, 3, 1)}}, [2, 3])
+    losses = DeformNetDynamicsLoss(wm, lambda_prior=1.0)(data)
+    assert "loss_prior" in losses.keys() and float(losses["loss_prior"]) > 0
+    sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
+    assert wm.prior.action_state_projector[0].weight.grad is not None
+    with pytest.raises(ValueError, match="imagine_mode"):
+        _wm(imagine_mode="mean")
+
+
+def test_diagnostics_measure_each_rung_against_its_baseline():
+    rgb, depth, K, T = _views(B=2)
+    encoder = PointNetEncoder(point_dims=(16, 32), head_dims=(16,))
+    field = ConditionalNeRF(hidden_dim=16, feature_dim=16, color_hidden_dim=8, num_density_layers=1)
+    renderer = NeRFRenderer(field, near=0.1, far=0.8, num_samples=8, bounds=BOX)
+    nerf = nerf_diagnostics(encoder, renderer, torch.rand(2, 50, 6) * 0.05, rgb, depth, K, T, BOX)
+    assert nerf["mask_iou_background"] == 0.0 and 0 <= nerf["mask_iou"] <= 1 and np.isfinite(nerf["object_psnr"])
+    with pytest.raises(ValueError, match="no pixel"):
+        nerf_diagnostics(encoder, renderer, torch.rand(2, 50, 6), rgb, torch.zeros_like(depth), K, T, BOX)
+    # an "encoder" that reads the shape exactly ranks pairs perfectly
+    offsets = torch.linspace(0, 0.05, 5)
+    particles = torch.rand(1, 30, 3).expand(5, -1, -1) + offsets[:, None, None]
+    clouds = torch.cat([particles, torch.zeros(5, 30, 3)], -1)
+    exact = lambda pc: (pc[..., :3].mean(-2), pc[..., :3].mean(-2), pc[..., :1, 0])  # noqa: E731
+    exact.eval = exact.train = lambda *a: None
+    exact.training = False
+    assert encoder_diagnostics(exact, clouds, particles)["embedding_cd_spearman"] > 0.9
+    with pytest.raises(ValueError, match="at least 3"):
+        encoder_diagnostics(exact, clouds[:2], particles[:2])
+    wm = _wm()
+    dyn = dynamics_diagnostics(wm, torch.randn(3, 4, 6), torch.rand(3, 3, 2))
+    assert {"rssm_error_k1", "copy_error_k3", "rssm_over_copy"} <= set(dyn)
+    with pytest.raises(ValueError, match="actions"):
+        dynamics_diagnostics(wm, torch.randn(3, 4, 6), torch.rand(3, 2, 2))
+    rew = reward_diagnostics(wm, torch.randn(3, 4, 6), torch.rand(3, 3, 2), torch.randn(2, 6), np.random.rand(3, 3, 2))
+    assert -1 <= rew["reward_spearman"] <= 1 and rew["pairs"] == 18
+    with pytest.raises(ValueError, match="true_costs"):
+        reward_diagnostics(wm, torch.randn(3, 4, 6), torch.rand(3, 3, 2), torch.randn(2, 6), np.zeros((3, 3, 3)))
+
+
+def test_sim_oracle_on_synthetic_poke_finds_the_one_poke_goal():
+    import deformnet_envs  # noqa: F401
+    from deformnet_envs.synthetic_poke import SyntheticPokeEnv
+    from deformnet_rl.planners.oracle import SimOraclePolicy
+
+    env = SyntheticPokeEnv(num_views=1, resolution=8)
+    env.reset(seed=0, options={"goal": "front"})
+    policy = SimOraclePolicy(env.oracle_dynamics(), Bounded(-1.0, 1.0, shape=(2,)), planning_horizon=1,
+                             optim_steps=8, num_candidates=128, top_k=12, seed=0)
+    td = TensorDict(particles=torch.from_numpy(env._particles), goal_particles=torch.from_numpy(env._goal["particles"]))
+    action = policy(td)["action"]
+    _, reward, *_ = env.step(action.numpy())
+    assert -reward < 0.3 * env.goal_cost(env._initial, "front")
