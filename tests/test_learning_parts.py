@@ -8,7 +8,12 @@ from tensordict import TensorDict
 from torchrl.data import Bounded
 
 from deformnet_rl.cameras import intrinsics_from_fov, look_at
-from deformnet_rl.diagnostics import dynamics_diagnostics, encoder_diagnostics, nerf_diagnostics, reward_diagnostics
+from deformnet_rl.diagnostics import (
+    dynamics_diagnostics,
+    encoder_diagnostics,
+    nerf_diagnostics,
+    reward_diagnostics,
+)
 from deformnet_rl.modules import ConditionalNeRF, NeRFRenderer, PointNetEncoder
 from deformnet_rl.modules.rendering import ray_box_intersection, sample_stratified
 from deformnet_rl.objectives.dynamics_loss import DeformNetDynamicsLoss
@@ -43,7 +48,7 @@ def test_a_renderer_with_bounds_shows_the_background_on_rays_that_miss_the_box()
     field = ConditionalNeRF(hidden_dim=16, feature_dim=16, color_hidden_dim=8, num_density_layers=1)
     renderer = NeRFRenderer(field, near=0.0, far=2.0, num_samples=8, bounds=BOX,
                             background_color=(0.2, 0.4, 0.6)).eval()
-    o = torch.tensor([[1.0, 1.0, 1.0]]); d = torch.tensor([[0.0, 0.0, -1.0]])
+    o, d = torch.tensor([[1.0, 1.0, 1.0]]), torch.tensor([[0.0, 0.0, -1.0]])
     out = renderer(o, d, torch.zeros(1, 64), torch.zeros(1, 16))
     assert float(out["opacity"]) == 0.0 and out["rgb"][0].tolist() == pytest.approx([0.2, 0.4, 0.6])
     with pytest.raises(ValueError, match="bounds"):
