@@ -78,6 +78,12 @@ class PointNetEncoderConfig:
     """xyz is divided by it (metres), so workspace coordinates are about unit size like the colors."""
     color_statistics: bool = True
     """Feed the cloud's color mean and std to the appearance head (see module docstring)."""
+    embedding_latents: str = "both"
+    """What ``embedding`` (the dynamics' input) holds: ``"both"`` (``[e_d | e_a]``, the paper) or
+    ``"deformation"`` (``e_d`` only). Lighting is drawn per episode and stays fixed within it, and no task
+    cost depends on it, yet with ``"both"`` it dominated the standardised embedding (measured on
+    SyntheticPoke: start states under two lightings lay 10x farther apart than the states one poke apart),
+    so the RSSM spent itself on it."""
     geometry_sees_color: bool = False
     """True: the paper's single trunk over xyz+rgb for both latents. False (default): ``e_d`` comes from
     an xyz-only trunk, so lighting cannot leak into the deformation latent (see module docstring)."""
@@ -137,6 +143,9 @@ class PointNetEncoder(nn.Module):
                 f"PointNetEncoderConfig: latent sizes must be > 0, got deformation_dim={config.deformation_dim}, "
                 f"appearance_dim={config.appearance_dim}"
             )
+        if config.embedding_latents not in ("both", "deformation"):
+            raise ValueError(f"PointNetEncoderConfig.embedding_latents: expected 'both' or 'deformation', got "
+                             f"{config.embedding_latents!r}")
         if not config.point_dims or min(config.point_dims) <= 0:
             raise ValueError(f"PointNetEncoderConfig.point_dims: expected positive widths, got {config.point_dims}")
         if config.position_scale <= 0:
@@ -167,7 +176,12 @@ class PointNetEncoder(nn.Module):
 
     @property
     def embedding_dim(self) -> int:
+        if self.config.embedding_latents == "deformation":
+            return self.config.deformation_dim
         return self.config.deformation_dim + self.config.appearance_dim
+
+    def _raw_embedding(self, e_d: torch.Tensor, e_a: torch.Tensor) -> torch.Tensor:
+        return e_d if self.config.embedding_latents == "deformation" else torch.cat([e_d, e_a], dim=-1)
 
     @staticmethod
     def _pool(features: torch.Tensor) -> torch.Tensor:
@@ -186,7 +200,7 @@ class PointNetEncoder(nn.Module):
             global_appearance = torch.cat([global_appearance, mean, std], dim=-1)
         e_d = self.deformation_head(global_geometry)
         e_a = self.appearance_head(global_appearance)
-        embedding = (torch.cat([e_d, e_a], dim=-1) - self.embedding_loc) / self.embedding_scale
+        embedding = (self._raw_embedding(e_d, e_a) - self.embedding_loc) / self.embedding_scale
         return embedding, e_d, e_a
 
     @torch.no_grad()
@@ -202,7 +216,8 @@ class PointNetEncoder(nn.Module):
             raise ValueError(f"fit_embedding_normalization: expected (B >= 2, N, 6) clouds, got {tuple(point_clouds.shape)}")
         was = self.training
         self.eval()
-        raw = torch.cat([torch.cat(self(point_clouds[i:i + chunk])[1:], dim=-1) for i in range(0, len(point_clouds), chunk)])
+        raw = torch.cat([self._raw_embedding(*self(point_clouds[i:i + chunk])[1:])
+                         for i in range(0, len(point_clouds), chunk)])
         self.train(was)
         loc = raw.mean(0)
         scale = (raw - loc).pow(2).mean().sqrt().clamp_min(1e-8)
@@ -210,8 +225,11 @@ class PointNetEncoder(nn.Module):
         self.embedding_scale.copy_(scale)
 
     def latents_from_embedding(self, embedding: torch.Tensor):
-        """``(e_d, e_a)`` of a (possibly predicted) standardised ``embedding``, for the NeRF to decode."""
+        """``(e_d, e_a)`` of a (possibly predicted) standardised ``embedding``, for the NeRF to decode;
+        ``e_a`` is None when the embedding holds ``e_d`` only."""
         raw = embedding * self.embedding_scale + self.embedding_loc
+        if self.config.embedding_latents == "deformation":
+            return raw, None
         return raw[..., : self.deformation_dim], raw[..., self.deformation_dim:]
 
     def as_tensordict_module(

@@ -2,9 +2,9 @@
 # Every key the recipe reads is declared here; task/ and preset/ files only change values, and an unknown
 # key (on the command line, with or without '+', or in a task/preset file) is an error.
 defaults:
-  - _self_          # first: task/ and preset/ override the values below
-  - task: pinch
+  - _self_          # first: preset/ and task/ override the values below
   - preset: cpu
+  - task: pinch     # last: a task may size itself (synthetic_poke does)
 
 run_name: ${task.name}-${preset.name}-seed${seed}
 seed: 0
@@ -59,6 +59,7 @@ representation:
   log_every: 50
 
 dynamics:
+  embedding_latents: deformation  # what the RSSM models: deformation (e_d) | both ([e_d | e_a], the paper)
   belief_dim: 200
   hidden_dim: 200
   num_categoricals: 32

@@ -100,6 +100,7 @@ def validate_config(cfg: DictConfig) -> None:
         "evaluation.goal_split": ("train", "test", "all"),
         "planning.objective": ("sum", "terminal"),
         "planning.imagine_mode": ("sample", "mode"),
+        "dynamics.embedding_latents": ("deformation", "both"),
     }
     for key, allowed in choices.items():
         value = OmegaConf.select(cfg, key)
@@ -188,7 +189,8 @@ def make_representation(cfg: DictConfig, env) -> tuple[PointNetEncoder, NeRFRend
     center = tuple(float(c) for c in (lo + hi) / 2)
     radius = float(np.linalg.norm(hi - lo) / 2)
     encoder = PointNetEncoder(deformation_dim=r.deformation_dim, appearance_dim=r.appearance_dim,
-                              position_center=center, position_scale=radius / 2)
+                              position_center=center, position_scale=radius / 2,
+                              embedding_latents=cfg.dynamics.embedding_latents)
     field = ConditionalNeRF(deformation_dim=r.deformation_dim, appearance_dim=r.appearance_dim,
                             hidden_dim=r.nerf_hidden_dim, num_density_layers=r.nerf_layers,
                             scene_center=center, scene_radius=radius)

@@ -251,8 +251,13 @@ def save_model_figures(path: Path, encoder, renderer, world_model, storage, max_
     latent = TensorDict({"state": state, "belief": belief, "goal_embedding": e0}, [1])
     imagined = world_model.imagine(latent, traj["action"][None].float())["next", "embedding_prediction"][0]
     world_model.train(was)
-    dreams = [recon[0]] + [render_latents(renderer, *encoder.latents_from_embedding(e), K[:1], T[:1], H, W)["rgb"][0]
-                           for e in imagined]
+    observed_e_a = encoder(clouds[0][None])[2][0]  # lighting is fixed within an episode
+
+    def decode(e):
+        e_d, e_a = encoder.latents_from_embedding(e)
+        return render_latents(renderer, e_d, observed_e_a if e_a is None else e_a, K[:1], T[:1], H, W)["rgb"][0]
+
+    dreams = [recon[0]] + [decode(e) for e in imagined]
     fig, axes = plt.subplots(3, n + 1, figsize=(1.7 * (n + 1), 5.3), squeeze=False)
     for t in range(n + 1):
         for row, image in enumerate((truth[t], recon[t], dreams[t])):
@@ -262,6 +267,13 @@ def save_model_figures(path: Path, encoder, renderer, world_model, storage, max_
     for row, label in enumerate(("camera", "NeRF of the observed cloud", "imagined (RSSM -> NeRF)")):
         axes[row, 0].text(-0.1, 0.5, label, transform=axes[row, 0].transAxes, rotation=90, ha="right",
                           va="center", fontsize=7)
+    return save_figure(fig, path, "figures/nerf_and_imagination", logger=logger, step=step)
+
+
+def save_figure(fig, path: Path, tag: str, *, logger=None, step: int = 0) -> Path:
+    """Write a matplotlib figure as PNG, close it, and log it under ``tag`` when the logger is wandb's."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=100)
@@ -269,5 +281,5 @@ def save_model_figures(path: Path, encoder, renderer, world_model, storage, max_
     if logger is not None and type(logger).__name__ == "WandbLogger":
         import wandb
 
-        logger.experiment.log({"figures/nerf_and_imagination": wandb.Image(str(path))}, step=step)
+        logger.experiment.log({tag: wandb.Image(str(path))}, step=step)
     return path

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from deformnet_recipes.deformnet.evaluation import save_figure
 from deformnet_rl.diagnostics import (
     dynamics_diagnostics,
     encoder_diagnostics,
@@ -162,14 +163,8 @@ def save_rungs_figure(history: list[dict], path: Path, *, logger=None, step: int
         ax.plot(rounds, get(f"planner/noop_cost_{split}"), f"{marker}--", color="gray", label=f"No-op, {split}")
     ax.set_title("5 closed loop: final cost", fontsize=9)
     ax.legend(fontsize=7)
-    for ax in axes:
+    for i, ax in enumerate(axes):
+        if i != 2:
+            ax.set_xticks(rounds)
         ax.set_xlabel(ax.get_xlabel() or "round")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    if logger is not None and type(logger).__name__ == "WandbLogger":
-        import wandb
-
-        logger.experiment.log({"figures/rungs": wandb.Image(str(path))}, step=step)
-    return path
+    return save_figure(fig, path, "figures/rungs", logger=logger, step=step)

@@ -17,3 +17,5 @@ dynamics:
   updates: 200
 evaluation:
   episodes: 4
+diagnostics:
+  planner_episodes: 1

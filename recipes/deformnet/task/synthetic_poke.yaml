@@ -1,6 +1,8 @@
 # @package _global_
 # Analytic poke task without a simulator (deformnet_envs.synthetic_poke): for tests and quick checks of
-# the pipeline, not one of the paper's tasks.
+# the pipeline, not one of the paper's tasks. Its sizes are its own (task files are applied after the
+# size presets): more random data than the Genesis tasks can afford and longer dynamics training, within
+# the learning benchmark's budget (the whole run in under 10 min on 2 cores), 20 test episodes.
 task:
   name: synthetic_poke
   env_id: DeformNet/SyntheticPoke-v0
@@ -12,8 +14,16 @@ env:
   max_steps: 3
   num_points: 256
   bounds: [[-0.06, -0.06, 0.001], [0.06, 0.06, 0.05]]
+collect:
+  random_trajectories: 40
 representation:
   near: 0.05
   far: 0.3
+  updates: 300
 dynamics:
   sequence_length: 2
+  updates: 1500
+evaluation:
+  episodes: 20
+diagnostics:
+  trajectories: 6
