@@ -38,6 +38,7 @@ TINY = [
     "planning.top_k=2",
     "planning.optim_steps=2",
     "evaluation.episodes=2",
+    "diagnostics.trajectories=2",
 ]
 
 
@@ -48,9 +49,10 @@ def _cfg(tmp_path, extra=()):
 
 def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     results = deformnet.main(_cfg(tmp_path))
-    assert list(results) == ["DeformNet", "No-op", "Random"]  # the method, its baseline, the others
+    # the method, its baseline, the others (the oracle: synthetic_poke has a cheap true model)
+    assert list(results) == ["DeformNet", "No-op", "Random", "Oracle (iCEM on the true simulator)"]
     payload = json.loads((tmp_path / "metrics.json").read_text())
-    assert list(payload["methods"]) == ["DeformNet", "No-op", "Random"]
+    assert list(payload["methods"]) == ["DeformNet", "No-op", "Random", "Oracle (iCEM on the true simulator)"]
     for method in ("DeformNet", "No-op", "Random"):
         summary = payload["methods"][method]["summary"]
         assert summary["chamfer_distance"]["n"] == 2
@@ -62,7 +64,7 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
         assert noop[i]["chamfer_distance"] == episode["start_chamfer_distance"]
         assert noop[i]["steps"] == 0 and noop[i]["actions"] == []
         assert abs(payload["methods"]["Random"]["episodes"][i]["start_soft_iou"] - episode["start_soft_iou"]) < 1e-6
-    for method in ("DeformNet", "Random"):
+    for method in ("DeformNet", "Random", "Oracle (iCEM on the true simulator)"):
         reduction = payload["methods"][method]["reduction"]
         assert reduction["n"] == 2 and reduction["cost_metric"] == "chamfer_distance"
         assert reduction["low"] <= reduction["mean"] <= reduction["high"]

@@ -267,7 +267,7 @@ def main(cfg: DictConfig) -> dict:
                 progress["dyn_updates"] += 1
                 bar.update(1)
                 if progress["dyn_updates"] % cfg.dynamics.log_every == 0:
-                    log_scalars(logger, {f"dynamics/{k}": float(v) for k, v in losses.items()},
+                    log_scalars(logger, {f"dynamics/{k}": float(v.detach()) for k, v in losses.items()},
                                 progress["dyn_updates"])
                     bar.set_postfix(kl=f"{float(losses['kl']):.2f}", reward_mae=f"{float(losses['reward_mae']):.3f}")
             mark("dynamics", t0)
