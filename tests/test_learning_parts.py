@@ -49,7 +49,8 @@ def test_a_renderer_with_bounds_shows_the_background_on_rays_that_miss_the_box()
     renderer = NeRFRenderer(field, near=0.0, far=2.0, num_samples=8, bounds=BOX,
                             background_color=(0.2, 0.4, 0.6)).eval()
     o, d = torch.tensor([[1.0, 1.0, 1.0]]), torch.tensor([[0.0, 0.0, -1.0]])
-    out = renderer(o, d, torch.zeros(1, 64), torch.zeros(1, 16))
+    with torch.no_grad():
+        out = renderer(o, d, torch.zeros(1, 64), torch.zeros(1, 16))
     assert float(out["opacity"]) == 0.0 and out["rgb"][0].tolist() == pytest.approx([0.2, 0.4, 0.6])
     with pytest.raises(ValueError, match="bounds"):
         NeRFRenderer(field, bounds=[[0, 0, 0], [0, 1, 1]])
@@ -201,3 +202,18 @@ def test_sim_oracle_on_synthetic_poke_finds_the_one_poke_goal():
     action = policy(td)["action"]
     _, reward, *_ = env.step(action.numpy())
     assert -reward < 0.3 * env.goal_cost(env._initial, "front")
+
+
+def test_diagnostics_reject_an_empty_heldout_set_and_an_unknown_goal_split():
+    from deformnet_envs.synthetic_poke import SyntheticPokeEnv
+    from deformnet_recipes.deformnet.rungs import measure_rungs
+
+    with pytest.raises(ValueError, match="held-out set is empty"):
+        measure_rungs(None, None, None, None, TensorDict({}, [0, 3]), {}, {})
+    env = SyntheticPokeEnv(num_views=1, resolution=8)
+    with pytest.raises(ValueError, match="split"):
+        env.split_goal_names("validation")
+    with pytest.raises(ValueError, match="goal"):
+        env.goal_cost(env._initial, "nowhere")
+    with pytest.raises(ValueError, match="empty"):
+        GoalRelabeler().set_pool(torch.zeros(0, 3), torch.zeros(4, 0))
