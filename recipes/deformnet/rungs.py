@@ -88,7 +88,7 @@ def measure_rungs(cfg, encoder, renderer, world_model, heldout: TensorDict, goal
         goals: ``{"train": goal_set(...), "test": goal_set(...)}``; costs: the same keys, :func:`true_costs`.
         closed_loop: optional callable ``split -> (mean final cost, mean No-op cost)`` of the MPC policy.
     """
-    if heldout.numel() == 0:
+    if heldout.batch_size.numel() == 0:
         raise ValueError("diagnostics: the held-out set is empty")
     B, T = heldout.batch_size
     out: dict[str, float] = {}
