@@ -82,8 +82,8 @@ class PointNetEncoderConfig:
     """What ``embedding`` (the dynamics' input) holds: ``"both"`` (``[e_d | e_a]``, the paper) or
     ``"deformation"`` (``e_d`` only). Lighting is drawn per episode and stays fixed within it, and no task
     cost depends on it, yet with ``"both"`` it dominated the standardised embedding (measured on
-    SyntheticPoke: start states under two lightings lay 10x farther apart than the states one poke apart),
-    so the RSSM spent itself on it."""
+    SyntheticPoke: the start state under different lightings at a mean squared distance of 205, states one
+    poke apart under one lighting at about 66), so the RSSM spent itself on it."""
     geometry_sees_color: bool = False
     """True: the paper's single trunk over xyz+rgb for both latents. False (default): ``e_d`` comes from
     an xyz-only trunk, so lighting cannot leak into the deformation latent (see module docstring)."""
