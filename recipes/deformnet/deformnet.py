@@ -34,7 +34,12 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     with_embedding_slots,
     write_results,
 )
-from deformnet_recipes.deformnet.evaluation import compare_methods, evaluate_policy, save_model_figures
+from deformnet_recipes.deformnet.evaluation import (
+    compare_methods,
+    evaluate_policy,
+    noop_episodes,
+    save_model_figures,
+)
 from deformnet_recipes.deformnet.rungs import (
     collect_heldout,
     goal_set,
@@ -68,9 +73,10 @@ def nerf_frames(sample: TensorDictBase, use_next: bool) -> TensorDictBase:
     return frames
 
 
-def update_goal_pool(relabeler: GoalRelabeler, storage, encoder, pool: int, seed: int, costs_done: dict) -> None:
+def update_goal_pool(relabeler: GoalRelabeler, storage, pool: int, seed: int, costs_done: dict) -> None:
     """Pool of stored next states as relabeled goals: costs (Chamfer, metres) of every stored next state
-    against each, computed when the buffer grew; embeddings refreshed with the current encoder."""
+    against each, computed when the buffer grew; embeddings read from the storage (call after
+    ``refresh_embeddings``, which re-encodes them with the current encoder)."""
     n = len(storage)
     if costs_done.get("n") != n:
         g = torch.Generator().manual_seed(seed + n)
@@ -78,10 +84,7 @@ def update_goal_pool(relabeler: GoalRelabeler, storage, encoder, pool: int, seed
         particles = storage[torch.arange(n)]["next", "particles"]
         costs_done["costs"] = torch.from_numpy(pairwise_chamfer(particles, particles[costs_done["pool"]]))
         costs_done["n"] = n
-    with torch.no_grad():
-        encoder.eval()
-        goals = encoder(storage[costs_done["pool"]]["next", "point_cloud"])[0]
-    relabeler.set_pool(goals, costs_done["costs"])
+    relabeler.set_pool(storage[costs_done["pool"]]["next", "embedding"], costs_done["costs"])
 
 
 def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: int, progress: dict, desc: str,
@@ -212,8 +215,7 @@ def main(cfg: DictConfig) -> dict:
         rows, _ = evaluate_policy(run_env, policy, cfg.diagnostics.planner_episodes, max_steps,
                                   seed=cfg.seed + 2000, desc=f"diagnostics ({split} goals)")
         final = float(np.mean([cost_of(r, cfg.task.metrics)[1] for r in rows]))
-        start = float(np.mean([cost_of({k[6:]: v for k, v in r.items() if k.startswith("start_")},
-                                       cfg.task.metrics)[1] for r in rows]))
+        start = float(np.mean([cost_of(r, cfg.task.metrics)[1] for r in noop_episodes(rows)]))
         return final, start
 
     for round_ in range(progress["round"], cfg.collect.rounds + 1):
@@ -251,8 +253,7 @@ def main(cfg: DictConfig) -> dict:
             t0 = time.perf_counter()
             refresh_embeddings(sequences, encoder)
             if relabeler.fraction > 0:
-                update_goal_pool(relabeler, sequences.storage, encoder, cfg.dynamics.relabel_goals, cfg.seed,
-                                 pool_cache)
+                update_goal_pool(relabeler, sequences.storage, cfg.dynamics.relabel_goals, cfg.seed, pool_cache)
             n_dyn = min(block, dyn_target - progress["dyn_updates"])
             for _ in range(n_dyn):
                 batch = sequences.sample().reshape(cfg.dynamics.batch_size, cfg.dynamics.sequence_length)

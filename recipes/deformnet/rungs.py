@@ -117,6 +117,16 @@ def measure_rungs(cfg, encoder, renderer, world_model, heldout: TensorDict, goal
     return out
 
 
+def _rank_panel(ax, rounds, curves: dict, baseline: str, title: str) -> None:
+    """A rank-correlation panel: one line per curve over rounds, the uninformed 0 dashed."""
+    for (label, values), marker in zip(curves.items(), "os", strict=False):
+        ax.plot(rounds, values, f"{marker}-", label=label)
+    ax.axhline(0, color="k", ls="--", label=baseline)
+    ax.set_ylim(-1, 1)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+
+
 def save_rungs_figure(history: list[dict], path: Path, *, logger=None, step: int = 0) -> Path:
     """One panel per rung, each against its trivial baseline, over training rounds."""
     import matplotlib
@@ -135,12 +145,8 @@ def save_rungs_figure(history: list[dict], path: Path, *, logger=None, step: int
     ax2.set_ylim(0, 1)
     ax.set_title("1 NeRF: object PSNR (dB), mask IoU", fontsize=9)
     ax.legend(fontsize=7, loc="lower left"), ax2.legend(fontsize=7, loc="lower right")
-    ax = axes[1]
-    ax.plot(rounds, get("encoder/embedding_cd_spearman"), "o-", label="encoder")
-    ax.axhline(0, color="k", ls="--", label="shape-blind")
-    ax.set_ylim(-1, 1)
-    ax.set_title("2 encoder: Spearman(|e_d - e_d'|, CD)", fontsize=9)
-    ax.legend(fontsize=7)
+    _rank_panel(axes[1], rounds, {"encoder": get("encoder/embedding_cd_spearman")}, "shape-blind",
+                "2 encoder: Spearman(|e_d - e_d'|, CD)")
     ax = axes[2]
     last = history[-1]
     ks = sorted(int(k.split("_k")[1]) for k in last if k.startswith("rssm/rssm_error_k"))
@@ -150,13 +156,8 @@ def save_rungs_figure(history: list[dict], path: Path, *, logger=None, step: int
     ax.set_xlabel("k (open-loop steps)")
     ax.set_title("3 RSSM: k-step embedding MSE", fontsize=9)
     ax.legend(fontsize=7)
-    ax = axes[3]
-    ax.plot(rounds, get("reward/spearman_train"), "o-", label="train goals")
-    ax.plot(rounds, get("reward/spearman_test"), "s-", label="test goals")
-    ax.axhline(0, color="k", ls="--", label="uninformed")
-    ax.set_ylim(-1, 1)
-    ax.set_title("4 reward head: Spearman(r^, -cost)", fontsize=9)
-    ax.legend(fontsize=7)
+    _rank_panel(axes[3], rounds, {"train goals": get("reward/spearman_train"), "test goals": get("reward/spearman_test")},
+                "uninformed", "4 reward head: Spearman(r^, -cost)")
     ax = axes[4]
     for split, marker in (("train", "o"), ("test", "s")):
         ax.plot(rounds, get(f"planner/cost_{split}"), f"{marker}-", label=f"MPC, {split} goals")
