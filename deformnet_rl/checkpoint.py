@@ -6,7 +6,9 @@ moment therefore leaves either the previous checkpoint or the new one, never a t
 checkpoint is kept as ``<name>.prev`` so that a checkpoint found corrupt on load (a bad disk, a copy cut
 short) still leaves one to fall back on, and the error says so.
 
-Each payload carries a format version and a SHA-256 of its serialized body, checked on load.
+Each payload carries a format version and a SHA-256 of its serialized body, checked on load. A write killed
+before its rename leaves its temporary file (``.<name>.<random>.tmp``) behind; the next save of the same
+checkpoint removes such leftovers (loading never deletes anything: a reader may run beside a writer).
 """
 from __future__ import annotations
 
@@ -15,13 +17,16 @@ import io
 import os
 import random
 import tempfile
+from glob import escape as glob_escape
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-__all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "rng_state", "set_rng_state"]
+__all__ = [
+    "CheckpointError", "save_checkpoint", "load_checkpoint", "remove_stale_temporaries", "rng_state", "set_rng_state",
+]
 
 FORMAT_VERSION = 1
 
@@ -43,6 +48,28 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def remove_stale_temporaries(path: str | os.PathLike, keep: str | os.PathLike | None = None) -> list[Path]:
+    """Delete the temporary files that killed writes of checkpoint ``path`` left in its folder.
+
+    Only files named like this module's temporaries for this checkpoint (``.<name>.*.tmp``) are touched;
+    ``keep`` (the write in progress) is spared. Returns the files removed.
+    """
+    path = Path(path)
+    keep = None if keep is None else Path(keep).resolve()
+    removed = []
+    if not path.parent.is_dir():
+        return removed
+    for leftover in path.parent.glob(f".{glob_escape(path.name)}.*.tmp"):
+        if keep is not None and leftover.resolve() == keep:
+            continue
+        try:
+            leftover.unlink()
+            removed.append(leftover)
+        except FileNotFoundError:
+            pass
+    return removed
+
+
 def save_checkpoint(state: dict[str, Any], path: str | os.PathLike) -> Path:
     """Write ``state`` to ``path`` atomically, keeping the previous file as ``<path>.prev``.
 
@@ -60,6 +87,7 @@ def save_checkpoint(state: dict[str, Any], path: str | os.PathLike) -> Path:
     body = buf.getvalue()
     payload = {"format_version": FORMAT_VERSION, "sha256": hashlib.sha256(body).hexdigest(), "body": body}
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    remove_stale_temporaries(path, keep=tmp)
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(payload, f)
@@ -92,7 +120,12 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unpickling failure means a corrupt file
-        raise CheckpointError(f"checkpoint {path} is corrupt or truncated ({type(err).__name__}: {err}){hint}") from err
+        # torch's message may advise retrying with weights_only=False, which is wrong here (our payload is
+        # plain bytes and always loads with weights_only=True): keep only its first line, never that advice
+        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        reason = "" if "weights" in first.lower() else f": {first[:200]}"
+        raise CheckpointError(f"checkpoint {path} is corrupt or truncated (torch.load failed with "
+                              f"{type(err).__name__}{reason}){hint}") from None
     if not isinstance(payload, dict) or "body" not in payload or "sha256" not in payload:
         raise CheckpointError(f"checkpoint {path} is not a deformnet-rl checkpoint (no checksummed body){hint}")
     if payload.get("format_version") != FORMAT_VERSION:

@@ -78,6 +78,9 @@ class DeformNetWorldModel(nn.Module):
             most likely class of each categorical, straight-through on the
             probabilities). With ``"mode"`` two candidate actions are compared
             without sampling noise in their predicted rewards. Defaults to ``"sample"``.
+        reward_compare (bool, optional): the reward head also reads ``e^_t - e_g`` and its square
+            (see :class:`GoalConditionedRewardPredictor`); needs the goal embedding to have the
+            embedding's size. Defaults to False.
 
     Attributes:
         prior (CategoricalRSSMPrior): recurrent model + transition predictor.
@@ -117,6 +120,7 @@ class DeformNetWorldModel(nn.Module):
         predictor_depth: int = 2,
         action_frequencies: int = 0,
         imagine_mode: str = "sample",
+        reward_compare: bool = False,
     ):
         super().__init__()
         if imagine_mode not in ("sample", "mode"):
@@ -154,7 +158,8 @@ class DeformNetWorldModel(nn.Module):
             belief_dim, self.state_dim, embedding_dim, hidden_dim=hidden_dim, depth=predictor_depth
         )
         self.reward_predictor = GoalConditionedRewardPredictor(
-            belief_dim, self.state_dim, self.goal_embedding_dim, hidden_dim=hidden_dim, depth=predictor_depth
+            belief_dim, self.state_dim, self.goal_embedding_dim, hidden_dim=hidden_dim, depth=predictor_depth,
+            embedding_predictor=self.embedding_predictor if reward_compare else None,
         )
 
     # ------------------------------------------------------------------ TensorDict views

@@ -14,6 +14,44 @@ import sys
 
 USAGE = __doc__
 
+# Errors that mean "the command line or a file it names is wrong": printed as one line, exit status 2.
+# Anything else is a bug and keeps its traceback.
+_USER_ERRORS = (ValueError, FileNotFoundError)
+
+
+def _fail(command: str, err: BaseException) -> int:
+    print(f"deformnet-rl {command}: {err}", file=sys.stderr)
+    return 2
+
+
+def _override_problem(overrides: list[str]) -> str | None:
+    """What is wrong with ``train``'s overrides, in one line, before hydra turns it into a page: an argument
+    that is not ``key=value``, an unknown key, or a task/preset file that does not exist."""
+    from omegaconf import OmegaConf
+
+    from deformnet_recipes.deformnet.deformnet_utils import CONFIG_DIR, _leaf_keys
+
+    known = _leaf_keys(OmegaConf.load(CONFIG_DIR / "config.yaml"))
+    groups = {g: sorted(p.stem for p in (CONFIG_DIR / g).glob("*.yaml")) for g in ("task", "preset")}
+    for item in overrides:
+        if item.startswith("-"):
+            continue  # hydra's own flags (--help, --cfg job, ...)
+        if "=" not in item:
+            return f"override {item!r}: expected key=value"
+        key, value = item.split("=", 1)
+        key = key.lstrip("+~")
+        if key in groups:
+            if value not in groups[key]:
+                return f"{key}={value!r}: no such {key}; expected one of {groups[key]}"
+            continue
+        if key.startswith("hydra.") or key.startswith("task.table_scale."):
+            continue
+        if key not in known:
+            near = sorted(k for k in known if k.split(".")[0] == key.split(".")[0])
+            hint = f"; keys of {key.split('.')[0]!r}: {near}" if near else ""
+            return f"unknown config key {key!r} in override {item!r}{hint}"
+    return None
+
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -22,10 +60,13 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     command, rest = argv[0], argv[1:]
     if command == "train":
+        problem = _override_problem(rest)
+        if problem:
+            return _fail("train", problem)
         from deformnet_recipes.deformnet import deformnet
 
         sys.argv = [sys.argv[0], *rest]
-        deformnet.main()
+        deformnet.main()  # hydra's own errors and the recipe's config errors exit with one line
         return 0
     if command == "evaluate":
         from deformnet_recipes.deformnet.evaluation import evaluate_checkpoint
@@ -34,8 +75,13 @@ def main(argv: list[str] | None = None) -> int:
         if len(checkpoint) != 1:
             print("evaluate: expected exactly one checkpoint=PATH argument\n" + USAGE, file=sys.stderr)
             return 2
+        from deformnet_rl.checkpoint import CheckpointError
+
         overrides = [a for a in rest if not a.startswith("checkpoint=")]
-        evaluate_checkpoint(checkpoint[0].split("=", 1)[1], overrides)
+        try:
+            evaluate_checkpoint(checkpoint[0].split("=", 1)[1], overrides)
+        except (CheckpointError, *_USER_ERRORS) as err:
+            return _fail("evaluate", err)
         return 0
     print(f"unknown command {command!r}; expected 'train' or 'evaluate'\n" + USAGE, file=sys.stderr)
     return 2

@@ -10,6 +10,7 @@ import torch
 from deformnet_rl.checkpoint import (
     CheckpointError,
     load_checkpoint,
+    remove_stale_temporaries,
     rng_state,
     save_checkpoint,
     set_rng_state,
@@ -76,3 +77,22 @@ def test_checkpoint_survives_sigkill_during_writes(tmp_path):
     proc.wait()
     state = load_checkpoint(path)
     assert bool((state["w"] == float(state["i"])).all())
+    # a killed write may leave its temporary file; the next save removes it, a load never deletes anything
+    leftovers = lambda: sorted(p.name for p in tmp_path.glob(".ckpt.pt.*.tmp"))  # noqa: E731
+    (tmp_path / ".ckpt.pt.abc123.tmp").write_bytes(b"torn")
+    other = tmp_path / ".other.pt.abc123.tmp"
+    other.write_bytes(b"another checkpoint's write")
+    load_checkpoint(path)
+    assert ".ckpt.pt.abc123.tmp" in leftovers()
+    save_checkpoint({"i": -1}, path)
+    assert leftovers() == [] and other.exists()
+    assert load_checkpoint(path)["i"] == -1
+
+
+def test_remove_stale_temporaries_spares_the_write_in_progress(tmp_path):
+    path = tmp_path / "run[1].pt"  # glob metacharacters in the name are taken literally
+    stale, current = tmp_path / ".run[1].pt.x.tmp", tmp_path / ".run[1].pt.y.tmp"
+    stale.write_bytes(b""), current.write_bytes(b"")
+    assert remove_stale_temporaries(path, keep=current) == [stale]
+    assert current.exists() and not stale.exists()
+    assert remove_stale_temporaries(tmp_path / "missing" / "c.pt") == []

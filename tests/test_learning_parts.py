@@ -14,6 +14,7 @@ from deformnet_rl.diagnostics import (
     nerf_diagnostics,
     reward_diagnostics,
 )
+from deformnet_rl.metrics import chamfer_distance
 from deformnet_rl.modules import ConditionalNeRF, NeRFRenderer, PointNetEncoder
 from deformnet_rl.modules.rendering import ray_box_intersection, sample_stratified
 from deformnet_rl.objectives.dynamics_loss import DeformNetDynamicsLoss
@@ -123,10 +124,52 @@ def test_goal_relabeler_rewrites_goal_and_reward_from_the_cost_matrix():
         GoalRelabeler(fraction=2.0)
 
 
+def test_goal_relabeler_future_goals_are_the_sequences_own_last_state():
+    relabel = GoalRelabeler(fraction=0.0, future_fraction=1.0, reward_scale=100.0, cost_fn=chamfer_distance)
+    particles = torch.rand(3, 4, 10, 3)  # (B, T, P, 3) next states
+    embedding = torch.randn(3, 4, 5)
+    batch = TensorDict({"goal_embedding": torch.zeros(3, 4, 5),
+                        "next": {"reward": torch.ones(3, 4, 1), "particles": particles, "embedding": embedding}},
+                       [3, 4])
+    out = relabel(batch)
+    assert torch.equal(out["goal_embedding"], embedding[:, -1:].expand(-1, 4, -1))
+    assert torch.allclose(out["next", "reward"][:, -1, 0], torch.zeros(3), atol=1e-6)  # the goal itself
+    expected = -chamfer_distance(particles[1, 0], particles[1, -1]) * 100.0
+    assert torch.isclose(out["next", "reward"][1, 0, 0], expected)
+    assert bool((out["next", "reward"][:, :-1] < 0).all())
+    with pytest.raises(ValueError, match="particles"):
+        relabel(batch.exclude(("next", "particles")))
+    with pytest.raises(ValueError, match="cost_fn"):
+        GoalRelabeler(future_fraction=0.5)
+    with pytest.raises(ValueError, match="at most 1"):
+        GoalRelabeler(fraction=0.7, future_fraction=0.5, cost_fn=chamfer_distance)
+
+
 def _wm(**kwargs):
     torch.manual_seed(0)
     return DeformNetWorldModel(embedding_dim=6, action_dim=2, belief_dim=8, hidden_dim=16, num_categoricals=4,
                                num_classes=4, **kwargs)
+
+
+def test_reward_compare_head_reads_the_predicted_embedding_against_the_goal():
+    wm = _wm(reward_compare=True)
+    names = [n for n, _ in wm.named_parameters()]
+    assert len(names) == len(set(names)) and not any(n.startswith("reward_predictor._compare") for n in names)
+    belief, state = torch.randn(5, 8), torch.randn(5, 16)
+    goal = wm.embedding_predictor(belief, state).detach()
+    # moving the goal away from the predicted embedding changes the reward through the comparison path too
+    head = wm.reward_predictor
+    base = head(belief, state, goal)
+    assert base.shape == (5, 1)
+    loss = head(belief, state, goal + 1.0).sum()
+    loss.backward()
+    assert wm.embedding_predictor.net[0].weight.grad is not None  # the comparison reaches e^
+    restored = _wm(reward_compare=True)
+    restored.load_state_dict(wm.state_dict())
+    torch.testing.assert_close(restored.reward_predictor(belief, state, goal), base)
+    with pytest.raises(ValueError, match="must match"):
+        DeformNetWorldModel(embedding_dim=6, action_dim=2, goal_embedding_dim=4, belief_dim=8, hidden_dim=16,
+                            num_categoricals=4, num_classes=4, reward_compare=True)
 
 
 def test_terminal_objective_sums_to_the_final_reward_minus_the_start_reward():

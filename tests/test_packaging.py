@@ -18,8 +18,16 @@ def test_every_package_folder_is_listed_in_pyproject():
         for init in folder.rglob("__init__.py"):
             rel = init.parent.relative_to(folder)
             found.add(".".join([name, *rel.parts]))
+    # folders holding only config files are listed too (setuptools warns about unlisted data folders)
+    data = set()
+    for name, folder in roots.items():
+        for yaml in folder.rglob("*.yaml"):
+            rel = yaml.parent.relative_to(folder)
+            if not (yaml.parent / "__init__.py").exists():
+                data.add(".".join([name, *rel.parts]))
     assert found - listed == set(), f"package folders missing from pyproject's packages: {sorted(found - listed)}"
-    assert listed - found == set(), f"pyproject lists packages that do not exist: {sorted(listed - found)}"
+    assert data - listed == set(), f"config folders missing from pyproject's packages: {sorted(data - listed)}"
+    assert listed - found - data == set(), f"pyproject lists packages that do not exist: {sorted(listed - found - data)}"
 
 
 def test_library_never_imports_the_task_suite_or_recipes():

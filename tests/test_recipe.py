@@ -106,7 +106,7 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
 
 def test_recipe_resumes_after_sigkill_without_losing_or_repeating_work(tmp_path):
     overrides = [*TINY, f"output_dir={tmp_path}", "representation.updates=40", "dynamics.updates=40",
-                 "dynamics.refresh_every=5", "evaluation.episodes=1", "collect.rounds=0"]
+                 "dynamics.refresh_every=5", "evaluation.episodes=1", "collect.rounds=0", "checkpoint_every=0"]
     cmd = [sys.executable, "-m", "deformnet_recipes.cli", "train", *overrides]
     env = {**os.environ, "HYDRA_FULL_ERROR": "1"}
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
@@ -152,9 +152,29 @@ def test_resume_from_a_corrupt_checkpoint_names_it_and_keeps_the_previous(tmp_pa
 
 def test_recipe_rejects_unknown_keys_before_doing_any_work(tmp_path):
     cfg = _cfg(tmp_path, ["+planning.horizn=3"])
-    with pytest.raises(ValueError, match="unknown config key"):
+    with pytest.raises(SystemExit, match="unknown config key"):
         deformnet.main(cfg)
     assert not (tmp_path / "checkpoint.pt").exists()
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["train", "+planning.horizn=3"], "unknown config key"),
+    (["train", "planning.horizn=3"], "planning.horizn"),
+    (["train", "task=pnich"], "no such task"),
+    (["evaluate", "checkpoint=CORRUPT"], "corrupt or truncated"),
+    (["evaluate", "checkpoint=MISSING"], "does not exist"),
+])
+def test_cli_errors_are_one_line_with_a_failing_status(tmp_path, argv, expected):
+    corrupt = tmp_path / "checkpoint.pt"
+    corrupt.write_bytes(b"not a checkpoint at all")
+    argv = [a.replace("CORRUPT", str(corrupt)).replace("MISSING", str(tmp_path / "nope.pt")) for a in argv]
+    env = {**os.environ, "WANDB_MODE": "disabled"}
+    done = subprocess.run([sys.executable, "-m", "deformnet_recipes.cli", *argv, f"output_dir={tmp_path}/run"],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode != 0
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, done.stderr
+    assert expected in lines[0] and "Traceback" not in done.stderr and "weights_only" not in done.stderr
 
 
 def test_compare_methods_refuses_methods_that_started_an_episode_from_different_states():

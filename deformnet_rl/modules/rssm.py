@@ -192,6 +192,9 @@ class GoalConditionedRewardPredictor(nn.Module):
         goal_embedding_dim (int): size of the goal embedding ``e_g``.
         hidden_dim (int, optional): MLP width. Defaults to 200.
         depth (int, optional): number of hidden layers. Defaults to 2.
+        embedding_predictor (EmbeddingPredictor, optional): if given, the head also reads
+            ``e^_t - e_g`` and its square, with ``e^_t`` this predictor's embedding of ``(h_t, z_t)`` (still
+            a function of ``h_t, z_t, e_g`` only). Defaults to None (the paper's plain concatenation).
 
     Inputs:
         belief: ``(..., belief_dim)``; state: ``(..., state_dim)``;
@@ -209,10 +212,25 @@ class GoalConditionedRewardPredictor(nn.Module):
     """
 
     def __init__(
-        self, belief_dim: int, state_dim: int, goal_embedding_dim: int, hidden_dim: int = 200, depth: int = 2
+        self, belief_dim: int, state_dim: int, goal_embedding_dim: int, hidden_dim: int = 200, depth: int = 2,
+        embedding_predictor: EmbeddingPredictor | None = None,
     ):
         super().__init__()
-        self.net = _silu_mlp(belief_dim + state_dim + goal_embedding_dim, 1, hidden_dim, depth)
+        extra = 0
+        if embedding_predictor is not None:
+            if embedding_predictor.embedding_dim != goal_embedding_dim:
+                raise ValueError(f"embedding_predictor: predicts {embedding_predictor.embedding_dim}-d embeddings, "
+                                 f"the goal embedding is {goal_embedding_dim}-d; they must match to be compared")
+            extra = 2 * goal_embedding_dim
+        # kept in a tuple, not registered: the world model owns the predictor and its parameters
+        self._compare = (embedding_predictor,) if embedding_predictor is not None else ()
+        self.net = _silu_mlp(belief_dim + state_dim + goal_embedding_dim + extra, 1, hidden_dim, depth)
 
     def forward(self, belief: torch.Tensor, state: torch.Tensor, goal_embedding: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([belief, state, goal_embedding], dim=-1))
+        inputs = [belief, state, goal_embedding]
+        if self._compare:
+            # the predicted embedding's difference to the goal, as explicit inputs: the head then compares
+            # two embeddings instead of having to learn the comparison for every goal from (h, z, e_g)
+            difference = self._compare[0](belief, state) - goal_embedding
+            inputs += [difference, difference.square()]
+        return self.net(torch.cat(inputs, dim=-1))

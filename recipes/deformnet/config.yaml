@@ -11,6 +11,7 @@ seed: 0
 device: cpu              # torch device for the models; the simulator's is env.sim_device
 output_dir: results/${run_name}
 resume: false            # continue from output_dir/checkpoint.pt (after a crash or kill)
+checkpoint_every: 60     # seconds of training between checkpoints (0: after every refresh block)
 planner: icem            # icem | cem | mppi | random | sim_oracle (iCEM on the true simulator, synthetic_poke)
 
 task:
@@ -74,7 +75,9 @@ dynamics:
   reward_scale: 100.0         # rewards (negative costs, metres) x this: unit-variance NLL then fits cm
   relabel_fraction: 0.5      # share of sequences whose goal is a stored state (hindsight; CD tasks only)
   relabel_goals: 64          # size of the pool of stored states used as relabeled goals
+  future_relabel_fraction: 0.0  # share whose goal is the sequence's own last state (HER "future"; CD tasks)
   action_frequencies: 0      # positional encoding of the action in the recurrent model (0: raw)
+  reward_compare: true       # reward head also reads e^ - e_g (predicted embedding against the goal's)
   lambda_prior: 0.0          # weight of one-step prior predictions of embedding and reward (0: eq. 4 only)
   log_every: 50
 

@@ -50,11 +50,13 @@ from deformnet_recipes.deformnet.rungs import (
 from deformnet_rl.checkpoint import (
     CheckpointError,
     load_checkpoint,
+    remove_stale_temporaries,
     rng_state,
     save_checkpoint,
     set_rng_state,
 )
 from deformnet_rl.diagnostics import pairwise_chamfer
+from deformnet_rl.metrics import chamfer_distance
 from deformnet_rl.relabeling import GoalRelabeler
 from deformnet_rl.scoring import cost_of
 
@@ -112,7 +114,11 @@ def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: i
 
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
-    validate_config(cfg)
+    try:
+        validate_config(cfg)
+    except ValueError as err:
+        # SystemExit passes through hydra's error report: one line and status 1, like hydra's own errors
+        raise SystemExit(f"deformnet-rl train: {err}") from None
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.pt"
@@ -136,12 +142,15 @@ def main(cfg: DictConfig) -> dict:
     progress = {"round": 0, "collected": 0, "next_traj_id": 0, "rep_updates": 0, "dyn_updates": 0}
 
     buffer_dir = out / "buffer"
-    relabel = cfg.dynamics.relabel_fraction > 0 and cfg.task.metrics[0] == "chamfer_distance"
-    if cfg.dynamics.relabel_fraction > 0 and not relabel:
+    wants_relabel = cfg.dynamics.relabel_fraction > 0 or cfg.dynamics.future_relabel_fraction > 0
+    relabel = wants_relabel and cfg.task.metrics[0] == "chamfer_distance"
+    if wants_relabel and not relabel:
         print(f"goal relabeling off: the cost of {cfg.task.name} is {cfg.task.metrics[0]}, not a Chamfer distance "
               "between states")
     relabeler = GoalRelabeler(cfg.dynamics.relabel_fraction if relabel else 0.0,
-                              reward_scale=cfg.dynamics.reward_scale, seed=cfg.seed)
+                              reward_scale=cfg.dynamics.reward_scale, seed=cfg.seed,
+                              future_fraction=cfg.dynamics.future_relabel_fraction if relabel else 0.0,
+                              cost_fn=chamfer_distance)
     pool_cache: dict = {}
     rungs_history: list[dict] = []
 
@@ -158,6 +167,9 @@ def main(cfg: DictConfig) -> dict:
             ckpt_path,
         )
 
+    if cfg.resume:
+        for leftover in remove_stale_temporaries(ckpt_path):
+            print(f"resume: removed {leftover.name}, left by a checkpoint write that was killed")
     if cfg.resume and ckpt_path.exists():
         try:
             state = load_checkpoint(ckpt_path)
@@ -235,6 +247,8 @@ def main(cfg: DictConfig) -> dict:
         encoder.train(), renderer.train(), world_model.train()
         bar = tqdm(total=rep_target + dyn_target, initial=progress["rep_updates"] + progress["dyn_updates"],
                    desc=f"train (round {round_})", unit="update")
+        refreshed_for = None  # (encoder updates, buffer length) the stored embeddings were computed at
+        last_checkpoint = time.perf_counter()
         while progress["rep_updates"] < rep_target or progress["dyn_updates"] < dyn_target:
             t0 = time.perf_counter()
             n_rep = min(block, rep_target - progress["rep_updates"])
@@ -251,9 +265,12 @@ def main(cfg: DictConfig) -> dict:
                     bar.set_postfix(psnr=f"{float(losses['psnr']):.1f}")
             mark("representation", t0)
             t0 = time.perf_counter()
-            refresh_embeddings(sequences, encoder)
-            if relabeler.fraction > 0:
-                update_goal_pool(relabeler, sequences.storage, cfg.dynamics.relabel_goals, cfg.seed, pool_cache)
+            if refreshed_for != (progress["rep_updates"], len(sequences)):
+                # only when the encoder or the buffer changed: once the NeRF stage is done, never again
+                refresh_embeddings(sequences, encoder)
+                if relabeler.fraction > 0:
+                    update_goal_pool(relabeler, sequences.storage, cfg.dynamics.relabel_goals, cfg.seed, pool_cache)
+                refreshed_for = (progress["rep_updates"], len(sequences))
             n_dyn = min(block, dyn_target - progress["dyn_updates"])
             for _ in range(n_dyn):
                 batch = sequences.sample().reshape(cfg.dynamics.batch_size, cfg.dynamics.sequence_length)
@@ -272,7 +289,10 @@ def main(cfg: DictConfig) -> dict:
                                 progress["dyn_updates"])
                     bar.set_postfix(kl=f"{float(losses['kl']):.2f}", reward_mae=f"{float(losses['reward_mae']):.3f}")
             mark("dynamics", t0)
-            checkpoint()
+            if time.perf_counter() - last_checkpoint >= cfg.checkpoint_every:
+                checkpoint()
+                last_checkpoint = time.perf_counter()
+        checkpoint()
         bar.close()
         save_model_figures(out / f"model_round{round_}.png", encoder, renderer, world_model, sequences.storage,
                            max_steps, logger=logger, step=progress["rep_updates"])

@@ -207,6 +207,7 @@ def make_world_model(cfg: DictConfig, encoder: PointNetEncoder, env) -> DeformNe
         embedding_dim=encoder.embedding_dim, action_dim=action_dim, belief_dim=d.belief_dim,
         hidden_dim=d.hidden_dim, num_categoricals=d.num_categoricals, num_classes=d.num_classes,
         action_frequencies=d.action_frequencies, imagine_mode=cfg.planning.imagine_mode,
+        reward_compare=d.reward_compare,
     ).to(cfg.device)
 
 

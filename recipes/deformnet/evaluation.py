@@ -180,6 +180,7 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
     from omegaconf import OmegaConf
 
     from deformnet_recipes.deformnet.deformnet_utils import (
+        CONFIG_DIR,
         make_env,
         make_representation,
         make_world_model,
@@ -189,7 +190,11 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
     from deformnet_rl.checkpoint import load_checkpoint
 
     state = load_checkpoint(checkpoint)
-    cfg = OmegaConf.create(state["config"])
+    # keys added to config.yaml after the checkpoint was written take their defaults
+    reference = OmegaConf.load(CONFIG_DIR / "config.yaml")
+    for key in ("defaults", "hydra"):
+        reference.pop(key, None)
+    cfg = OmegaConf.merge(reference, OmegaConf.create(state["config"]))
     OmegaConf.set_struct(cfg, True)
     for item in overrides:
         if "=" not in item:

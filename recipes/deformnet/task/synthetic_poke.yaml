@@ -3,6 +3,9 @@
 # the pipeline, not one of the paper's tasks. Its sizes are its own (task files are applied after the
 # size presets): more random data than the Genesis tasks can afford and longer dynamics training, within
 # the learning benchmark's budget (the whole run in under 10 min on 2 cores), 20 test episodes.
+# Measured (README, "Does it learn?"): with 40 trajectories even a plain MLP from the poke to the next
+# embedding did no better than predicting the mean; with 512 fused points instead of 256 the stored
+# state nearest to the `front` goal in embedding space is the goal's own state (with 256 it was not).
 task:
   name: synthetic_poke
   env_id: DeformNet/SyntheticPoke-v0
@@ -12,17 +15,17 @@ env:
   num_views: 2
   resolution: 32
   max_steps: 3
-  num_points: 256
+  num_points: 512
   bounds: [[-0.06, -0.06, 0.001], [0.06, 0.06, 0.05]]
 collect:
-  random_trajectories: 40
+  random_trajectories: 200
 representation:
   near: 0.05
   far: 0.3
   updates: 300
 dynamics:
   sequence_length: 2
-  updates: 1500
+  updates: 3000
 evaluation:
   episodes: 20
 diagnostics:
