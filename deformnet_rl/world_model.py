@@ -405,7 +405,9 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
             reward of a step is the *change* of the prediction, ``r^(s_{t+1}) - r^(s_t)``, so the summed
             rewards telescope to the prediction for the final state minus a constant: any planner that
             sums rewards (CEM, MPPI, iCEM) then optimises the cost of the final predicted state, the
-            paper's eq. (1). Defaults to ``"sum"``.
+            paper's eq. (1). ``"embedding_distance"``: the reward of a step is minus the Euclidean distance
+            of the embedding predicted for the state it reaches to the goal embedding (the reward head is
+            not used; needs goal embeddings of the embedding's size). Defaults to ``"sum"``.
         device (torch.device, optional): defaults to ``"cpu"``.
 
     Examples:
@@ -436,8 +438,11 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
         device: torch.device | str = "cpu",
         objective: str = "sum",
     ):
-        if objective not in ("sum", "terminal"):
-            raise ValueError(f"objective: expected 'sum' or 'terminal', got {objective!r}")
+        if objective not in ("sum", "terminal", "embedding_distance"):
+            raise ValueError(f"objective: expected 'sum', 'terminal' or 'embedding_distance', got {objective!r}")
+        if objective == "embedding_distance" and world_model.goal_embedding_dim != world_model.embedding_dim:
+            raise ValueError(f"objective='embedding_distance': the goal embedding ({world_model.goal_embedding_dim}-d) "
+                             f"must have the embedding's size ({world_model.embedding_dim}-d)")
         self.objective = objective
         if not isinstance(world_model, DeformNetWorldModel):
             raise TypeError(f"world_model: expected a DeformNetWorldModel, got {type(world_model).__name__}")
@@ -487,6 +492,8 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
         next_state, next_belief, reward = self.world_model.imagine_step(state, belief, action, goal)
         if self.objective == "terminal":
             reward = reward - self.world_model.reward_predictor(belief, state, goal)
+        elif self.objective == "embedding_distance":
+            reward = self._embedding_distance_reward(next_belief, next_state, goal)
         state, belief = next_state, next_belief
         done = torch.zeros(*shape, 1, dtype=torch.bool, device=reward.device)
         return TensorDict._new_unsafe(
@@ -494,6 +501,10 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
              "done": done, "terminated": done.clone()},
             batch_size=shape, device=self.device,
         )
+
+    def _embedding_distance_reward(self, belief, state, goal) -> torch.Tensor:
+        predicted = self.world_model.embedding_predictor(belief, state)
+        return -(predicted - goal).norm(dim=-1, keepdim=True)
 
     def _checked_action(self, action, shape: torch.Size) -> torch.Tensor:
         if action is None:
@@ -564,6 +575,8 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
             next_state, next_belief, reward = imagine_step(state, belief, action, goal)
             if terminal:
                 reward, previous_reward = reward - previous_reward, reward
+            elif self.objective == "embedding_distance":
+                reward = self._embedding_distance_reward(next_belief, next_state, goal)
             flags = torch.zeros(4, *shape, 1, dtype=torch.bool, device=state.device)
             next_td = new({"state": next_state, "belief": next_belief, "goal_embedding": goal, "reward": reward,
                            "done": flags[0], "terminated": flags[1]}, batch_size=shape, device=device)

@@ -188,6 +188,26 @@ def test_terminal_objective_sums_to_the_final_reward_minus_the_start_reward():
         DeformNetLatentEnv(wm, Bounded(-1.0, 1.0, shape=(2,)), objective="final")
 
 
+def test_embedding_distance_objective_is_minus_the_predicted_embeddings_distance_to_the_goal():
+    wm = _wm(imagine_mode="mode")
+    goal = torch.randn(3, 6)
+    latent = TensorDict({"state": torch.zeros(3, 16), "belief": torch.zeros(3, 8), "goal_embedding": goal}, [3])
+    actions = torch.rand(3, 2, 2) * 2 - 1
+    env = DeformNetLatentEnv(wm, Bounded(-1.0, 1.0, shape=(2,)), objective="embedding_distance")
+    steps = iter(range(2))
+    out = env.rollout(2, lambda td: td.set("action", actions[:, next(steps)]), tensordict=latent.clone(),
+                      auto_reset=False)
+    predicted = wm.embedding_predictor(out["next", "belief"], out["next", "state"])
+    expected = -(predicted - goal[:, None]).norm(dim=-1, keepdim=True)
+    torch.testing.assert_close(out["next", "reward"], expected)
+    stepped = env.step(latent.clone().set("action", actions[:, 0]))  # the generic path agrees
+    torch.testing.assert_close(stepped["next", "reward"], expected[:, 0])
+    other = DeformNetWorldModel(embedding_dim=6, action_dim=2, goal_embedding_dim=4, belief_dim=8, hidden_dim=16,
+                                num_categoricals=4, num_classes=4)
+    with pytest.raises(ValueError, match="embedding's size"):
+        DeformNetLatentEnv(other, Bounded(-1.0, 1.0, shape=(2,)), objective="embedding_distance")
+
+
 def test_action_encoding_widens_the_recurrent_input_and_keeps_the_interface():
     wm = _wm(action_frequencies=3)
     assert wm.prior.encode_action(torch.zeros(5, 2)).shape == (5, 2 * 7)

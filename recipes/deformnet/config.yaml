@@ -88,7 +88,9 @@ planning:
   top_k: 8
   gradient_steps: 2          # iCEM gradient refinement (0: off)
   return_threshold: null     # stop planning early once the predicted return exceeds it
-  objective: sum             # sum: summed predicted rewards | terminal: cost of the final state (eq. 1)
+  # embedding_distance: -|e^ - e_g| summed over the plan (measured best here, README "Does it learn?") |
+  # sum: summed reward-head predictions | terminal: the reward head's cost of the final state (eq. 1)
+  objective: embedding_distance
   imagine_mode: sample       # sample: prior samples as in training | mode: most likely prior state
 
 evaluation:

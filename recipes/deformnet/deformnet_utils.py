@@ -98,7 +98,7 @@ def validate_config(cfg: DictConfig) -> None:
         "logger.backend": ("wandb", "csv", "none"),
         "logger.mode": ("offline", "online"),
         "evaluation.goal_split": ("train", "test", "all"),
-        "planning.objective": ("sum", "terminal"),
+        "planning.objective": ("sum", "terminal", "embedding_distance"),
         "planning.imagine_mode": ("sample", "mode"),
         "dynamics.embedding_latents": ("deformation", "both"),
     }

@@ -5,7 +5,7 @@ preset:
 env:
   preset: cpu
 collect:
-  random_trajectories: 6
+  random_trajectories: 16
   rounds: 1
   trajectories_per_round: 2
 representation:
@@ -14,7 +14,7 @@ representation:
   updates: 200
   batch_size: 2
 dynamics:
-  updates: 200
+  updates: 1000
 evaluation:
   episodes: 4
 diagnostics:

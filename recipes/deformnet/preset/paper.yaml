@@ -31,5 +31,6 @@ planning:
   num_candidates: 300
   top_k: 20
   gradient_steps: 5
+  objective: terminal     # eq. (1): the reward head's cost of the final predicted state
 evaluation:
   episodes: 100

@@ -1,0 +1,111 @@
+"""Does a trained SyntheticPoke model rank *candidate actions* like the truth? (the rung under the planner)
+
+Usage:
+    python scripts/candidate_ranking.py results/<synthetic_poke run>/checkpoint.pt [--grid 11]
+
+From the task's start state it takes a grid of single pokes, computes each one's true next state with the
+poke rule and its true cost against every train and test goal, and compares, per goal:
+
+* ``reward|prior``: the model's predicted reward after imagining the poke (prior, most likely state), the
+  number the planner maximises;
+* ``reward|posterior``: the reward head on the latent of the *true* next observation (model error
+  removed, only the head and the encoder remain);
+* ``-|e^ - e_g|``: the negative distance of the imagined embedding to the goal's.
+
+For each it prints the Spearman correlation with ``-cost`` and the true cost of its best-ranked poke as a
+fraction of the No-op cost (below 1: that poke is better than doing nothing), beside the best and mean
+poke. It also prints the imagined embedding's squared error against predicting the mean next embedding
+and against copying the start one. Only SyntheticPoke has the cheap true model this needs.
+"""
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from scipy.stats import spearmanr
+from tensordict import TensorDict
+
+from deformnet_envs.synthetic_poke import poke
+from deformnet_recipes.deformnet.deformnet_utils import (
+    CONFIG_DIR,
+    make_env,
+    make_representation,
+    make_world_model,
+)
+from deformnet_recipes.deformnet.rungs import goal_set
+from deformnet_rl.checkpoint import load_checkpoint
+from deformnet_rl.metrics import chamfer_distance
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("checkpoint")
+    parser.add_argument("--grid", type=int, default=11, help="pokes per axis over [-1, 1]^2")
+    args = parser.parse_args()
+    state = load_checkpoint(args.checkpoint)
+    reference = OmegaConf.load(CONFIG_DIR / "config.yaml")
+    reference.pop("defaults"), reference.pop("hydra")
+    cfg = OmegaConf.merge(reference, OmegaConf.create(state["config"]))
+    if cfg.task.name != "synthetic_poke":
+        raise SystemExit(f"{args.checkpoint}: a {cfg.task.name!r} checkpoint; this probe needs synthetic_poke's "
+                         "true poke rule")
+    torch.manual_seed(0)
+    env = make_env(cfg, goal_split="test", seed=0)
+    encoder, _ = make_representation(cfg, env)
+    encoder.load_state_dict(state["encoder"])
+    world_model = make_world_model(cfg, encoder, env)
+    world_model.load_state_dict(state["world_model"])
+    encoder.eval(), world_model.eval()
+    world_model.imagine_mode = "mode"
+    raw = env.base_env._env.unwrapped
+    fusion = env.transform[0]
+    start = env.reset()
+
+    axis = torch.linspace(-1, 1, args.grid)
+    grid = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
+    p0 = torch.from_numpy(raw._initial).double()
+    particles = [poke(p0, a.double()) for a in grid]
+    clouds = []
+    for p in particles:
+        raw._particles = p.float().numpy()
+        views = raw._observe()
+        clouds.append(fusion(TensorDict({k: torch.as_tensor(views[k]) for k in
+                                         ("rgb", "depth", "intrinsics", "extrinsics")}, []))["point_cloud"])
+    n = len(grid)
+    with torch.no_grad():
+        true_next = encoder(torch.stack(clouds))[0]
+        e0 = encoder(start["point_cloud"][None])[0][0]
+        _, s0, b0 = world_model.initial_posterior(e0)
+        _, _, b1 = world_model.prior(s0.expand(n, -1), b0.expand(n, -1), grid)
+        _, s1 = world_model.posterior(b1, true_next)
+        latent = TensorDict({"state": s0.expand(n, -1), "belief": b0.expand(n, -1),
+                             "goal_embedding": e0.expand(n, -1)}, [n])
+        imagined = world_model.imagine(latent, grid[:, None, :])
+        predicted = imagined["next", "embedding_prediction"][:, 0]
+        belief, z = imagined["next", "belief"][:, 0], imagined["next", "state"][:, 0]
+        print(f"imagined next embedding, squared error: {float((predicted - true_next).pow(2).sum(-1).mean()):.1f}; "
+              f"predicting the mean: {float((true_next.mean(0) - true_next).pow(2).sum(-1).mean()):.1f}; "
+              f"copying the start: {float((e0 - true_next).pow(2).sum(-1).mean()):.1f}")
+        print("goal | scorer | Spearman with -cost | best-ranked poke's cost / No-op  (best poke / No-op, mean / No-op)")
+        for split in ("train", "test"):
+            goals = goal_set(env, split)
+            for name, goal_cloud, goal_particles in zip(goals["names"], goals["point_cloud"], goals["particles"]):
+                target = torch.as_tensor(goal_particles).double()
+                truth = np.array([float(chamfer_distance(p, target)) for p in particles])
+                noop = float(chamfer_distance(p0, target))
+                eg = encoder(goal_cloud[None])[0][0].expand(n, -1)
+                scorers = {
+                    "reward|prior": world_model.reward_predictor(belief, z, eg)[:, 0].numpy(),
+                    "reward|posterior": world_model.reward_predictor(b1, s1, eg)[:, 0].numpy(),
+                    "-|e^ - e_g|": -(predicted - eg).norm(dim=-1).numpy(),
+                }
+                for scorer, score in scorers.items():
+                    rho = spearmanr(score, -truth).statistic
+                    print(f"{split}/{name} | {scorer} | {rho:+.2f} | {truth[np.argmax(score)] / noop:.2f}  "
+                          f"({truth.min() / noop:.2f}, {truth.mean() / noop:.2f})")
+
+
+if __name__ == "__main__":
+    main()
