@@ -91,7 +91,8 @@ def main() -> None:
         print("goal | scorer | Spearman with -cost | best-ranked poke's cost / No-op  (best poke / No-op, mean / No-op)")
         for split in ("train", "test"):
             goals = goal_set(env, split)
-            for name, goal_cloud, goal_particles in zip(goals["names"], goals["point_cloud"], goals["particles"]):
+            for name, goal_cloud, goal_particles in zip(goals["names"], goals["point_cloud"], goals["particles"],
+                                                        strict=True):
                 target = torch.as_tensor(goal_particles).double()
                 truth = np.array([float(chamfer_distance(p, target)) for p in particles])
                 noop = float(chamfer_distance(p0, target))
