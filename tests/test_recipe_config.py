@@ -28,6 +28,7 @@ def test_paper_preset_has_the_papers_sizes():
     assert cfg.collect.random_trajectories == 100
     assert cfg.planning.optim_steps == 50
     assert cfg.env.preset == "paper"
+    assert cfg.planning.objective == "terminal"  # eq. (1) on the reward head
 
 
 def test_unknown_override_key_is_an_error():
@@ -48,6 +49,9 @@ def test_added_key_is_rejected_by_validation():
         ("logger.backend=tensorboard", "logger.backend: expected one of"),
         ("planning.top_k=0", "planning.top_k: expected a positive integer"),
         ("dynamics.sequence_length=9", "must not exceed env.max_steps"),
+        ("checkpoint_every=-1", "checkpoint_every: expected a number >= 0"),
+        ("dynamics.future_relabel_fraction=0.6", "expected at most 1"),
+        ("planning.objective=distance", "planning.objective: expected one of"),
     ],
 )
 def test_bad_values_are_named(override, message):

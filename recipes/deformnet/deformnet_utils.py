@@ -114,6 +114,13 @@ def validate_config(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{key}: expected a positive integer, got {value!r}")
+    for key in ("checkpoint_every", "dynamics.future_relabel_fraction", "dynamics.relabel_fraction"):
+        value = OmegaConf.select(cfg, key)
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
+            raise ValueError(f"{key}: expected a number >= 0, got {value!r}")
+    if cfg.dynamics.relabel_fraction + cfg.dynamics.future_relabel_fraction > 1:
+        raise ValueError("dynamics.relabel_fraction + dynamics.future_relabel_fraction: expected at most 1, got "
+                         f"{cfg.dynamics.relabel_fraction + cfg.dynamics.future_relabel_fraction}")
     if cfg.dynamics.sequence_length > cfg.env.max_steps:
         raise ValueError(f"dynamics.sequence_length ({cfg.dynamics.sequence_length}) must not exceed "
                          f"env.max_steps ({cfg.env.max_steps}): slices are taken inside episodes")
