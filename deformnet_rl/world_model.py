@@ -248,13 +248,18 @@ class DeformNetWorldModel(nn.Module):
         Returns:
             state ``(..., state_dim)``, belief ``(..., belief_dim)``, reward ``(..., 1)``.
         """
-        if self.imagine_mode == "mode":
-            logits, belief = self.prior._belief_and_logits(state, belief, action)
-            state = self.prior_mode(logits)
-        else:
-            _, state, belief = self.prior(state, belief, action)
+        state, belief = self.transition(state, belief, action)
         reward = self.reward_predictor(belief, state, goal_embedding)
         return state, belief, reward
+
+    def transition(self, state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The latent part of :meth:`imagine_step` (no reward head): ``(state, belief)`` after ``action``."""
+        if self.imagine_mode == "mode":
+            logits, belief = self.prior._belief_and_logits(state, belief, action)
+            return self.prior_mode(logits), belief
+        _, state, belief = self.prior(state, belief, action)
+        return state, belief
 
     # ------------------------------------------------------------------ sequences
     def observe(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -489,12 +494,7 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
                        if value is None]
             raise ValueError(f"DeformNetLatentEnv.step: the tensordict has no {missing} entry; a step needs the "
                              "latent state, belief and the goal_embedding the reward head is conditioned on")
-        next_state, next_belief, reward = self.world_model.imagine_step(state, belief, action, goal)
-        if self.objective == "terminal":
-            reward = reward - self.world_model.reward_predictor(belief, state, goal)
-        elif self.objective == "embedding_distance":
-            reward = self._embedding_distance_reward(next_belief, next_state, goal)
-        state, belief = next_state, next_belief
+        state, belief, reward = self._imagine_step(state, belief, action, goal)
         done = torch.zeros(*shape, 1, dtype=torch.bool, device=reward.device)
         return TensorDict._new_unsafe(
             {"state": state, "belief": belief, "goal_embedding": goal, "reward": reward,
@@ -502,9 +502,16 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
             batch_size=shape, device=self.device,
         )
 
-    def _embedding_distance_reward(self, belief, state, goal) -> torch.Tensor:
-        predicted = self.world_model.embedding_predictor(belief, state)
-        return -(predicted - goal).norm(dim=-1, keepdim=True)
+    def _imagine_step(self, state, belief, action, goal):
+        """One model step and its reward under ``objective`` (``"embedding_distance"`` skips the reward head)."""
+        if self.objective == "embedding_distance":
+            state, belief = self.world_model.transition(state, belief, action)
+            predicted = self.world_model.embedding_predictor(belief, state)
+            return state, belief, -(predicted - goal).norm(dim=-1, keepdim=True)
+        next_state, next_belief, reward = self.world_model.imagine_step(state, belief, action, goal)
+        if self.objective == "terminal":
+            reward = reward - self.world_model.reward_predictor(belief, state, goal)
+        return next_state, next_belief, reward
 
     def _checked_action(self, action, shape: torch.Size) -> torch.Tensor:
         if action is None:
@@ -563,7 +570,8 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
         state, belief, goal = _latent(tensordict, self.world_model, "DeformNetLatentEnv.rollout")
         shape = tensordict.batch_size
         device = self.device
-        imagine_step = self.world_model.imagine_step
+        # the terminal objective carries the previous prediction instead of recomputing it every step
+        imagine_step = self.world_model.imagine_step if self.objective == "terminal" else self._imagine_step
         new = TensorDict._new_unsafe
         steps = []
         terminal = self.objective == "terminal"
@@ -575,8 +583,6 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
             next_state, next_belief, reward = imagine_step(state, belief, action, goal)
             if terminal:
                 reward, previous_reward = reward - previous_reward, reward
-            elif self.objective == "embedding_distance":
-                reward = self._embedding_distance_reward(next_belief, next_state, goal)
             flags = torch.zeros(4, *shape, 1, dtype=torch.bool, device=state.device)
             next_td = new({"state": next_state, "belief": next_belief, "goal_embedding": goal, "reward": reward,
                            "done": flags[0], "terminated": flags[1]}, batch_size=shape, device=device)

@@ -27,11 +27,9 @@ def _fail(command: str, err: BaseException) -> int:
 def _override_problem(overrides: list[str]) -> str | None:
     """What is wrong with ``train``'s overrides, in one line, before hydra turns it into a page: an argument
     that is not ``key=value``, an unknown key, or a task/preset file that does not exist."""
-    from omegaconf import OmegaConf
+    from deformnet_recipes.deformnet.deformnet_utils import CONFIG_DIR, known_config_keys
 
-    from deformnet_recipes.deformnet.deformnet_utils import CONFIG_DIR, _leaf_keys
-
-    known = _leaf_keys(OmegaConf.load(CONFIG_DIR / "config.yaml"))
+    known = known_config_keys()
     groups = {g: sorted(p.stem for p in (CONFIG_DIR / g).glob("*.yaml")) for g in ("task", "preset")}
     for item in overrides:
         if item.startswith("-"):

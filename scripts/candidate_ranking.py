@@ -23,13 +23,12 @@ import argparse
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 from scipy.stats import spearmanr
 from tensordict import TensorDict
 
 from deformnet_envs.synthetic_poke import poke
 from deformnet_recipes.deformnet.deformnet_utils import (
-    CONFIG_DIR,
+    checkpoint_config,
     make_env,
     make_representation,
     make_world_model,
@@ -45,9 +44,7 @@ def main() -> None:
     parser.add_argument("--grid", type=int, default=11, help="pokes per axis over [-1, 1]^2")
     args = parser.parse_args()
     state = load_checkpoint(args.checkpoint)
-    reference = OmegaConf.load(CONFIG_DIR / "config.yaml")
-    reference.pop("defaults"), reference.pop("hydra")
-    cfg = OmegaConf.merge(reference, OmegaConf.create(state["config"]))
+    cfg = checkpoint_config(state)
     if cfg.task.name != "synthetic_poke":
         raise SystemExit(f"{args.checkpoint}: a {cfg.task.name!r} checkpoint; this probe needs synthetic_poke's "
                          "true poke rule")

@@ -226,11 +226,16 @@ class GoalConditionedRewardPredictor(nn.Module):
         self._compare = (embedding_predictor,) if embedding_predictor is not None else ()
         self.net = _silu_mlp(belief_dim + state_dim + goal_embedding_dim + extra, 1, hidden_dim, depth)
 
-    def forward(self, belief: torch.Tensor, state: torch.Tensor, goal_embedding: torch.Tensor) -> torch.Tensor:
+    def forward(self, belief: torch.Tensor, state: torch.Tensor, goal_embedding: torch.Tensor,
+                predicted_embedding: torch.Tensor | None = None) -> torch.Tensor:
+        """``predicted_embedding``: the embedding predictor's output for ``(belief, state)`` when the caller
+        already has it (it is computed here otherwise); read only with ``embedding_predictor``."""
         inputs = [belief, state, goal_embedding]
         if self._compare:
             # the predicted embedding's difference to the goal, as explicit inputs: the head then compares
             # two embeddings instead of having to learn the comparison for every goal from (h, z, e_g)
-            difference = self._compare[0](belief, state) - goal_embedding
+            if predicted_embedding is None:
+                predicted_embedding = self._compare[0](belief, state)
+            difference = predicted_embedding - goal_embedding
             inputs += [difference, difference.square()]
         return self.net(torch.cat(inputs, dim=-1))

@@ -208,9 +208,10 @@ class DeformNetDynamicsLoss(LossModule):
         target_embedding = data.get(("next", "embedding"))
 
         # eq. (4), first term: Gaussian embedding predictor -> squared error.
-        embedding_error = (model.embedding_predictor(next_belief, next_state) - target_embedding).pow(2).sum(-1)
+        predicted_embedding = model.embedding_predictor(next_belief, next_state)
+        embedding_error = (predicted_embedding - target_embedding).pow(2).sum(-1)
         # eq. (4), second term: -ln p(r | h, z, e_g) of a unit-variance Gaussian, constant dropped.
-        predicted_reward = model.reward_predictor(next_belief, next_state, goal)
+        predicted_reward = model.reward_predictor(next_belief, next_state, goal, predicted_embedding)
         reward_error = predicted_reward - reward
         reward_nll = 0.5 * reward_error.pow(2).squeeze(-1)
 
@@ -229,8 +230,9 @@ class DeformNetDynamicsLoss(LossModule):
         extra = {}
         if self.lambda_prior > 0:
             prior_state = model.prior_mode(out.get(("next", "prior_logits")))
-            prior_embedding_error = (model.embedding_predictor(next_belief, prior_state) - target_embedding).pow(2).sum(-1)
-            prior_reward_error = model.reward_predictor(next_belief, prior_state, goal) - reward
+            prior_embedding = model.embedding_predictor(next_belief, prior_state)
+            prior_embedding_error = (prior_embedding - target_embedding).pow(2).sum(-1)
+            prior_reward_error = model.reward_predictor(next_belief, prior_state, goal, prior_embedding) - reward
             prior_terms = prior_embedding_error + 0.5 * prior_reward_error.pow(2).squeeze(-1)
             extra["loss_prior"] = self.lambda_prior * sum_time_mean_batch(prior_terms)
             extra["prior_reward_mae"] = prior_reward_error.detach().abs().mean()

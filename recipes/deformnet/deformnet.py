@@ -289,10 +289,11 @@ def main(cfg: DictConfig) -> dict:
                                 progress["dyn_updates"])
                     bar.set_postfix(kl=f"{float(losses['kl']):.2f}", reward_mae=f"{float(losses['reward_mae']):.3f}")
             mark("dynamics", t0)
-            if time.perf_counter() - last_checkpoint >= cfg.checkpoint_every:
+            more = progress["rep_updates"] < rep_target or progress["dyn_updates"] < dyn_target
+            if more and time.perf_counter() - last_checkpoint >= cfg.checkpoint_every:
                 checkpoint()
                 last_checkpoint = time.perf_counter()
-        checkpoint()
+        checkpoint()  # the end of the round's training, once
         bar.close()
         save_model_figures(out / f"model_round{round_}.png", encoder, renderer, world_model, sequences.storage,
                            max_steps, logger=logger, step=progress["rep_updates"])

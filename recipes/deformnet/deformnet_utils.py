@@ -42,6 +42,8 @@ __all__ = [
     "make_replay_buffer",
     "make_logger",
     "refresh_embeddings",
+    "known_config_keys",
+    "checkpoint_config",
     "ENV_METRICS",
     "UNSTORED_KEYS",
     "EnvMetricsReader",
@@ -77,6 +79,19 @@ def _leaf_keys(cfg, prefix="") -> set[str]:
     return keys
 
 
+def known_config_keys() -> set[str]:
+    """Every leaf key ``config.yaml`` declares (``task.table_scale`` counts as one)."""
+    return _leaf_keys(OmegaConf.load(CONFIG_DIR / "config.yaml"))
+
+
+def checkpoint_config(state: dict) -> DictConfig:
+    """The config a checkpoint was trained with; keys added to ``config.yaml`` since take their defaults."""
+    reference = OmegaConf.load(CONFIG_DIR / "config.yaml")
+    for key in ("defaults", "hydra"):
+        reference.pop(key, None)
+    return OmegaConf.merge(reference, OmegaConf.create(state["config"]))
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Reject keys that ``config.yaml`` does not declare (typos in overrides, ``+key=...``, task files).
 
@@ -86,8 +101,7 @@ def validate_config(cfg: DictConfig) -> None:
     Raises:
         ValueError: unknown keys, or a choice outside its allowed values.
     """
-    reference = OmegaConf.load(CONFIG_DIR / "config.yaml")
-    known = _leaf_keys(reference)
+    known = known_config_keys()
     seen = _leaf_keys(cfg)
     unknown = sorted(seen - known)
     if unknown:

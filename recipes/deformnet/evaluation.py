@@ -180,7 +180,7 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
     from omegaconf import OmegaConf
 
     from deformnet_recipes.deformnet.deformnet_utils import (
-        CONFIG_DIR,
+        checkpoint_config,
         make_env,
         make_representation,
         make_world_model,
@@ -190,11 +190,7 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
     from deformnet_rl.checkpoint import load_checkpoint
 
     state = load_checkpoint(checkpoint)
-    # keys added to config.yaml after the checkpoint was written take their defaults
-    reference = OmegaConf.load(CONFIG_DIR / "config.yaml")
-    for key in ("defaults", "hydra"):
-        reference.pop(key, None)
-    cfg = OmegaConf.merge(reference, OmegaConf.create(state["config"]))
+    cfg = checkpoint_config(state)
     OmegaConf.set_struct(cfg, True)
     for item in overrides:
         if "=" not in item:
