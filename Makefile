@@ -13,7 +13,7 @@ APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libglu1-mesa libosme
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 PYTEST_ARGS ?=
 
-.PHONY: setup system-deps venv quickstart test lint bench clean
+.PHONY: setup system-deps venv quickstart test lint bench bench-peers clean
 
 system-deps:
 	@if command -v apt-get >/dev/null; then \
@@ -43,6 +43,11 @@ test: setup
 
 lint: setup
 	$(VENV)/bin/ruff check deformnet_rl envs recipes benchmarks tests
+
+# The peer planners of benchmarks/planners.py --peers (mbrl-lib's and pytorch_icem's iCEM). --no-deps: both
+# would otherwise pull an unpinned torch (a CUDA build) and gym; what they need at run time is listed here.
+bench-peers: setup
+	$(PIP) install -q --no-deps mbrl==0.2.0 termcolor pytorch_icem==0.1.0 colorednoise arm-pytorch-utilities pytorch-seed
 
 bench: setup
 	for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

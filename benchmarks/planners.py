@@ -54,6 +54,19 @@ try:
 except Exception:  # noqa: BLE001 - mbrl-lib is an optional peer; its absence is reported, not hidden
     HAVE_MBRL = False
 
+try:
+    import colorednoise
+    import numpy as np
+    import pytorch_icem
+    import pytorch_icem.icem
+
+    HAVE_PYTORCH_ICEM = True
+except Exception:  # noqa: BLE001 - pytorch_icem is an optional peer; its absence is reported, not hidden
+    HAVE_PYTORCH_ICEM = False
+
+PEERS_INSTALL = "make bench-peers (pip install --no-deps mbrl==0.2.0 termcolor pytorch_icem==0.1.0 colorednoise " \
+                "arm-pytorch-utilities pytorch-seed)"
+
 
 @dataclass
 class Meter:
@@ -145,6 +158,64 @@ class MbrlICEMPolicy:
         with torch.no_grad():
             plan = self.optimizer.optimize(returns)
         td.set("action", torch.as_tensor(plan[0], dtype=torch.float32))
+        return td
+
+
+class _SeededColoredNoise:
+    """Stands in for the ``colorednoise`` module inside pytorch_icem, with a seeded generator."""
+
+    def __init__(self, noise):
+        self.powerlaw_psd_gaussian = noise
+
+
+class PytorchICEMPolicy:
+    """pytorch_icem's ``iCEM`` (UM-ARM-Lab, 0.1.0) as a closed-loop policy on a TorchRL model env (peer).
+
+    pytorch_icem has no action bounds: it samples ``mean + std * noise`` unclipped and leaves the bounds to
+    the dynamics. The adapter clips every sequence into the env's bounds before it is evaluated, and the
+    executed action too, which is what an env that saturates its inputs does. Its cost of a sequence is the
+    negative return of that (clipped) sequence rolled out through the env from the current state, so
+    evaluations are counted exactly as for every other planner. Its own defaults are kept (colored-noise
+    exponent 3, keep 0.5 of the elites, momentum 0.05, zero initial mean, shifted distribution between
+    calls); ``sigma`` is set to a quarter of the action range, the same initial std as the other planners.
+    """
+
+    def __init__(self, env, horizon, iterations, population, top_k, seed):
+        spec = env.action_spec
+        self.low, self.high = spec.space.low.float(), spec.space.high.float()
+        self.env, self.horizon = env, horizon
+        self.root = None
+        # pytorch_icem draws its coloured noise with colorednoise.powerlaw_psd_gaussian and no random_state,
+        # i.e. from fresh OS entropy on every call: unseeded. The adapter hands it a seeded generator.
+        self.rng = np.random.default_rng(seed)
+        noise = colorednoise.powerlaw_psd_gaussian
+        self.noise = lambda exponent, size: noise(exponent, size, random_state=self.rng)
+
+        def dynamics(x, u):  # the state is carried by the env rollout in the cost below
+            return x
+
+        def trajectory_cost(x, u):
+            u = torch.maximum(torch.minimum(u, self.high), self.low)
+            n = u.shape[0]
+            batch = self.root.unsqueeze(0).expand(n).clone()
+            out = self.env.rollout(self.horizon, _OpenLoop(u), auto_reset=False, tensordict=batch,
+                                   break_when_any_done=False)
+            return -out["next", "reward"].sum((1, 2))
+
+        nx, nu = env.observation_spec["observation"].shape[-1], spec.shape[-1]
+        # pytorch_icem 0.1.0 checks ``len(sigma.shape) != nu``, which rejects every sigma (even its default)
+        # when nu > 1; a (1, ..., 1, nu) tensor passes that check and broadcasts like a (nu,) one.
+        sigma = ((self.high - self.low) / 4).reshape(*([1] * (nu - 1)), nu)
+        self.icem = pytorch_icem.iCEM(dynamics, trajectory_cost, nx, nu, sigma=sigma, num_samples=population,
+                                      num_elites=top_k, horizon=horizon, warmup_iters=iterations,
+                                      online_iters=iterations, device="cpu")
+
+    def __call__(self, td):
+        self.root = td.select("observation")
+        pytorch_icem.icem.colorednoise = _SeededColoredNoise(self.noise)
+        with torch.no_grad():
+            action = self.icem.command(td["observation"])
+        td.set("action", torch.maximum(torch.minimum(action.float(), self.high), self.low))
         return td
 
 
@@ -290,16 +361,168 @@ def report(results, problems, planners, grid, seeds, out_png):
     print(f"\nplot: {out_png}")
 
 
+# -- iCEM against its peers on bounded problems (--peers) ----------------------------------------------------
+
+PEER_PROBLEMS = {
+    "point_mass_far": (
+        lambda: PointMassEnv(initial_observation=torch.tensor([-3.0, 0.5, 0.0, 0.0]),
+                             action_low=[-0.3, -1.0], action_high=[1.0, 1.0]),
+        "point mass from (-3, 0.5), x force in [-0.3, 1]: the optimum rides the x upper bound (the far one)"),
+    # name: (factory, description). Every one: 12 MPC steps, horizon 10, 4 iterations per call.
+    "point_mass_asym": (
+        lambda: PointMassEnv(initial_observation=torch.tensor([1.0, -0.5, 0.0, 0.0]),
+                             action_low=[-0.3, -1.0], action_high=[1.0, 1.0]),
+        "point mass from (1, -0.5) to the origin, x force in [-0.3, 1]: the optimum rides the x lower bound"),
+    "point_mass_corner": (
+        lambda: PointMassEnv(initial_observation=torch.tensor([3.0, 2.0, 0.0, 0.0]),
+                             action_low=[-0.3, -0.5], action_high=[1.0, 1.0]),
+        "point mass from (3, 2), forces in [-0.3, 1] x [-0.5, 1]: both axes on their lower bounds"),
+    "pendulum_asym": (
+        lambda: PendulumSwingUpEnv(action_low=-0.5, action_high=2.0),
+        "pendulum hanging down, torque in [-0.5, 2]: swings on a one-sided torque"),
+}
+PEER_BUDGETS = (48, 96, 192, 384, 768, 1536, 3072)
+PEER_STEPS, PEER_HORIZON, PEER_ITERS = 12, 10, 4
+
+
+def _top_k(population):
+    return max(2, math.ceil(0.1 * population))
+
+
+def _evaluations_per_call(name, population):
+    """Steady-state trajectory evaluations per call (a warm start present), as each implementation counts."""
+    k = _top_k(population)
+    if name == "pytorch-icem":
+        return PEER_ITERS * population  # kept elites are part of the population and re-evaluated
+    if name == "mbrl-icem":
+        kept = math.ceil(0.3 * k)
+        pops = [math.ceil(max(population * 1.25 ** -i, 2 * k)) for i in range(PEER_ITERS)]
+        # kept (shifted) elites re-evaluated every iteration but the last, which adds the mean instead
+        return sum(pops) + kept * (PEER_ITERS - 1) + 1
+    kept = math.ceil(0.3 * k)
+    pops = [min(population, max(int(population * 1.25 ** -i), 2 * k)) for i in range(PEER_ITERS)]
+    return sum(pops) + kept  # shifted elites at the first iteration; later kept elites are not re-simulated
+
+
+def _population_for(name, budget):
+    return min(range(2, budget + 1), key=lambda n: (abs(_evaluations_per_call(name, n) - budget), n))
+
+
+ICEM_VARIANTS = {"icem": {}, "icem-project": {"bound_handling": "project", "init_std": 1.0}}
+
+
+def make_peer(name, env, population, seed):
+    if name in ICEM_VARIANTS:
+        icem_kwargs = ICEM_VARIANTS[name]
+        return ICEMPlanner(env, PEER_HORIZON, PEER_ITERS, population, _top_k(population), seed=seed, **icem_kwargs)
+    if name == "mbrl-icem":
+        return MbrlICEMPolicy(env, PEER_HORIZON, PEER_ITERS, population, _top_k(population))
+    if name == "pytorch-icem":
+        return PytorchICEMPolicy(env, PEER_HORIZON, PEER_ITERS, population, _top_k(population), seed)
+    raise ValueError(name)
+
+
+def run_peers(problems, planners, budgets, seeds):
+    results = {}
+    for prob in problems:
+        factory = PEER_PROBLEMS[prob][0]
+        for name in planners:
+            for budget in budgets:
+                pop = _population_for(name, budget)
+                rets, calls, evals = [], [], []
+                for seed in range(seeds):
+                    env = factory()
+                    meter = Meter(PEER_HORIZON).attach(env)
+                    torch.manual_seed(seed)
+                    policy = make_peer(name, env, pop, seed)
+                    cost, call_s = closed_loop(env, policy, meter, PEER_STEPS)
+                    rets.append(-cost)
+                    calls.append(call_s)
+                    evals.append(meter.rows / PEER_HORIZON / PEER_STEPS)
+                results[(prob, name, budget)] = {
+                    "return": statistics.mean(rets), "std": statistics.stdev(rets) if seeds > 1 else 0.0,
+                    "evals": statistics.mean(evals), "call_ms": 1e3 * statistics.mean(calls), "population": pop}
+                r = results[(prob, name, budget)]
+                print(f"{prob:18s} {name:13s} budget {budget:5d} (N={pop:4d}) evals/call {r['evals']:7.1f} "
+                      f"return {r['return']:10.4f} ± {r['std']:.4f}  {r['call_ms']:.1f} ms/call", flush=True)
+        # the best known return: the best cell, or a long reference run of ICEMPlanner (10 iterations of 1,024
+        # candidates with the gradient step, about 8,000 evaluations per call), whichever is higher
+        rets = []
+        for seed in range(seeds):
+            env = factory()
+            torch.manual_seed(seed)
+            planner = ICEMPlanner(env, PEER_HORIZON, 10, 1024, 32, seed=seed, grad_steps=20, init_std=1.0,
+                                  bound_handling="project")
+            rets.append(-closed_loop(env, planner, Meter(PEER_HORIZON), PEER_STEPS)[0])
+        results[(prob, "reference")] = statistics.mean(rets)
+        results[(prob, "best")] = max([statistics.mean(rets)] + [r["return"] for (p, *_), r in results.items()
+                                                                  if p == prob and isinstance(r, dict)])
+    return results
+
+
+def report_peers(results, problems, planners, budgets, seeds):
+    print(f"\n## iCEM implementations, closed loop ({PEER_STEPS} MPC steps, horizon {PEER_HORIZON}, "
+          f"{PEER_ITERS} iterations, {seeds} seeds; gap = 1 - return / best known return)\n")
+    for prob in problems:
+        print(f"**{prob}**: {PEER_PROBLEMS[prob][1]}; best known return {results[(prob, 'best')]:.4f}\n")
+        print("| budget (evals/call) | " + " | ".join(f"{n} return (gap) | {n} evals, ms/call" for n in planners) + " |")
+        print("|---" * (1 + 2 * len(planners)) + "|")
+        best = results[(prob, "best")]
+        for b in budgets:
+            cells = []
+            for n in planners:
+                r = results[(prob, n, b)]
+                gap = (best - r["return"]) / abs(best)
+                cells += [f"{r['return']:.4f} ± {r['std']:.4f} ({100 * gap:.1f}%)", f"{r['evals']:.0f}, {r['call_ms']:.1f}"]
+            print(f"| {b} | " + " | ".join(cells) + " |")
+        print()
+    ours = [n for n in planners if n in ICEM_VARIANTS]
+    peers = [n for n in planners if n not in ICEM_VARIANTS]
+    if not ours or not peers:
+        return
+    for mine in ours:
+        settings = ", ".join(f"{k}={v!r}" for k, v in ICEM_VARIANTS[mine].items()) or "its defaults"
+        fails = []
+        for prob in problems:
+            for b in budgets:
+                r = results[(prob, mine, b)]["return"]
+                top = max(results[(prob, n, b)]["return"] for n in peers)
+                if r < top - 1e-9 * abs(top):  # equal returns (both on the optimum) count as a tie
+                    fails.append(f"{prob} at {b}: {r:.4f} < {top:.4f}")
+        print(f"target ({mine}: ICEMPlanner with {settings}): mean return >= the better peer's at every budget "
+              f"on every problem: {'met' if not fails else 'NOT met in ' + str(len(fails)) + ' of ' + str(len(problems) * len(budgets)) + ' cells (' + '; '.join(fails) + ')'}")
+        if "mbrl-icem" in planners:
+            ratios = [results[(p, mine, b)]["call_ms"] / results[(p, "mbrl-icem", b)]["call_ms"]
+                      for p in problems for b in budgets]
+            print(f"target ({mine}): wall time per call <= 1.5x mbrl-lib's at equal evaluations: worst ratio "
+                  f"{max(ratios):.2f}, median {statistics.median(ratios):.2f}: {'met' if max(ratios) <= 1.5 else 'NOT met'}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=list(PROBLEMS))
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--quick", action="store_true", help="small grid and 2 seeds (smoke run)")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--peers", action="store_true",
+                        help="ICEMPlanner against mbrl-lib's and pytorch_icem's iCEM on bounded problems, by budget")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "docs", "figures",
                                                         "planners_cost_vs_samples.png"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.peers:
+        peers = list(ICEM_VARIANTS) + (["mbrl-icem"] if HAVE_MBRL else []) + (
+            ["pytorch-icem"] if HAVE_PYTORCH_ICEM else [])
+        if len(peers) < 3:
+            print(f"peer implementations missing ({sorted({'mbrl-icem', 'pytorch-icem'} - set(peers))}): {PEERS_INSTALL}")
+        problems = list(PEER_PROBLEMS)
+        budgets = PEER_BUDGETS if not args.quick else (48, 384)
+        seeds = 2 if args.quick else args.seeds
+        t = time.perf_counter()
+        results = run_peers(problems, peers, budgets, seeds)
+        report_peers(results, problems, peers, budgets, seeds)
+        print(f"total wall time {time.perf_counter() - t:.0f} s (torch threads: {args.threads})")
+        return
     planners = ["icem", "icem+grad", "cem", "mppi"] + (["mbrl-icem"] if HAVE_MBRL else [])
     if not HAVE_MBRL:
         print("mbrl-lib not importable: its ICEMOptimizer is left out (pip install --no-deps mbrl==0.2.0 termcolor)")

@@ -42,6 +42,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("checkpoint")
     parser.add_argument("--grid", type=int, default=11, help="pokes per axis over [-1, 1]^2")
+    parser.add_argument("--closed-loop", action="store_true",
+                        help="also run greedy closed-loop episodes on the grid with each scorer (see below)")
+    parser.add_argument("--scorers", default="truth,encoder,model",
+                        help="closed-loop scorers, comma-separated, of truth, encoder, model")
     args = parser.parse_args()
     state = load_checkpoint(args.checkpoint)
     cfg = checkpoint_config(state)
@@ -103,6 +107,71 @@ def main() -> None:
                     rho = spearmanr(score, -truth).statistic
                     print(f"{split}/{name} | {scorer} | {rho:+.2f} | {truth[np.argmax(score)] / noop:.2f}  "
                           f"({truth.min() / noop:.2f}, {truth.mean() / noop:.2f})")
+    if args.closed_loop:
+        greedy_closed_loop(cfg, env, raw, fusion, encoder, world_model, grid, args.scorers.split(","))
+
+
+def _embed_particles(raw, fusion, encoder, particles: torch.Tensor) -> torch.Tensor:
+    """The encoder's embedding of the views of each state in ``particles (n, P, 3)`` (default lighting)."""
+    clouds = []
+    for p in particles:
+        raw._particles = p.float().numpy()
+        views = raw._observe()
+        clouds.append(fusion(TensorDict({k: torch.as_tensor(views[k]) for k in
+                                         ("rgb", "depth", "intrinsics", "extrinsics")}, []))["point_cloud"])
+    with torch.no_grad():
+        return encoder(torch.stack(clouds))[0]
+
+
+def greedy_closed_loop(cfg, env, raw, fusion, encoder, world_model, grid: torch.Tensor,
+                       scorers=("truth", "encoder", "model")) -> None:
+    """Greedy one-step MPC over the grid of pokes, ``env.max_steps`` steps from the start, per goal, with
+    three scorers of a candidate: ``truth`` (-CD of its true next state: the planner's ceiling on this grid),
+    ``encoder`` (-|e(true next) - e_g|: a perfect dynamics model under the learned encoder) and ``model``
+    (-|e^ - e_g| imagined from the posterior latent, as the recipe plans). An episode stops early at the
+    task's success threshold, as the env does. Prints the final CD of each as a fraction of No-op's.
+    """
+    n, steps = len(grid), int(cfg.env.max_steps)
+    threshold = float(raw.success_threshold)
+    p0 = torch.from_numpy(raw._initial).double()
+    print(f"\ngreedy closed loop on the {int(round(n ** 0.5))}^2 grid, {steps} steps, stop at CD < {threshold}: "
+          "final CD / No-op per scorer (actions chosen)")
+    print("goal | " + " | ".join(scorers))
+    for split in ("train", "test"):
+        goals = goal_set(env, split)
+        for name, goal_cloud, goal_particles in zip(goals["names"], goals["point_cloud"], goals["particles"],
+                                                    strict=True):
+            target = torch.as_tensor(goal_particles).double()
+            noop = float(chamfer_distance(p0, target))
+            with torch.no_grad():
+                eg = encoder(goal_cloud[None])[0][0]
+            row = []
+            for scorer in scorers:
+                p, chosen = p0, []
+                with torch.no_grad():
+                    e = _embed_particles(raw, fusion, encoder, p[None])[0]
+                    _, s, b = world_model.initial_posterior(e)
+                for _ in range(steps):
+                    if float(chamfer_distance(p, target)) < threshold:
+                        break
+                    nxt = torch.stack([poke(p, a.double()) for a in grid])
+                    if scorer == "truth":
+                        score = -torch.stack([chamfer_distance(q, target) for q in nxt])
+                    elif scorer == "encoder":
+                        score = -(_embed_particles(raw, fusion, encoder, nxt) - eg).norm(dim=-1)
+                    else:
+                        with torch.no_grad():
+                            s1, b1 = world_model.transition(s.expand(n, -1), b.expand(n, -1), grid)
+                            score = -(world_model.embedding_predictor(b1, s1) - eg).norm(dim=-1)
+                    k = int(torch.argmax(score))
+                    chosen.append([round(float(x), 2) for x in grid[k]])
+                    p = nxt[k]
+                    with torch.no_grad():  # the posterior on the real outcome, as the MPC policy filters
+                        e = _embed_particles(raw, fusion, encoder, p[None])[0]
+                        _, _, b = world_model.prior(s, b, grid[k])
+                        _, s = world_model.posterior(b, e)
+                row.append(f"{float(chamfer_distance(p, target)) / noop:.2f} {chosen}")
+            print(f"{split}/{name} | " + " | ".join(row))
 
 
 if __name__ == "__main__":

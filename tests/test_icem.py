@@ -241,6 +241,39 @@ def test_icem_respects_asymmetric_action_bounds_in_closed_loop():
     assert float(a.max()) > 1.0
 
 
+def test_project_mode_evaluates_and_executes_only_actions_inside_the_bounds():
+    env = PointMassEnv(initial_observation=torch.tensor([3.0, 2.0, 0.0, 0.0]), action_low=LOW, action_high=HIGH)
+    planner = ICEMPlanner(env, 6, 4, 32, 4, seed=0, init_std=2.0, bound_handling="project")
+    calls = []
+    hook = env.world_model.register_forward_pre_hook(lambda m, args: calls.append(args[0]["action"].clone()))
+    traj = env.rollout(5, planner)
+    hook.remove()
+    seen = torch.cat([c.reshape(-1, 2) for c in calls])
+    assert float(seen.min(0).values.sub(LOW).min()) >= 0 and float(HIGH.sub(seen.max(0).values).min()) >= 0
+    a = traj["action"]
+    assert bool((a >= LOW).all() and (a <= HIGH).all())
+    # the optimum rides the lower bounds from this start, and the unclipped mean moves past them
+    assert torch.allclose(a[0], LOW, atol=1e-6)
+    mean = planner._warm["mean"]
+    assert bool((mean[0] < LOW).all())
+    margin = 2.0 * (HIGH - LOW) / 2
+    assert bool((mean >= LOW - margin - 1e-6).all() and (mean <= HIGH + margin + 1e-6).all())
+
+
+def test_project_mode_reaches_a_bound_active_optimum_closer_than_clip_at_a_small_budget():
+    # the optimum from (1, -0.5) with x force >= -0.3 pushes on that bound for several steps
+    def make():
+        return PointMassEnv(initial_observation=torch.tensor([1.0, -0.5, 0.0, 0.0]), action_low=[-0.3, -1.0],
+                            action_high=[1.0, 1.0])
+
+    costs = {}
+    for mode in ("clip", "project"):
+        runs = [_closed_loop_cost(env := make(), ICEMPlanner(env, 10, 4, 32, 4, seed=s, init_std=2.0,
+                                                             bound_handling=mode), 12) for s in range(4)]
+        costs[mode] = sum(runs) / len(runs)
+    assert costs["project"] < costs["clip"]
+
+
 def test_icem_initial_std_follows_the_bounds():
     env = _asym_point_mass()
     planner = ICEMPlanner(env, 4, 1, 8, 2, init_std=0.5, seed=0)
@@ -453,6 +486,7 @@ def test_drop_in_for_cem_planner_signature():
         ((5, 2, 8, 2), {"keep_elites_fraction": 1.5}, "keep_elites_fraction"),
         ((5, 2, 8, 2), {"alpha": 1.0}, "alpha"),
         ((5, 2, 8, 2), {"execute": "first"}, "execute"),
+        ((5, 2, 8, 2), {"bound_handling": "reflect"}, "bound_handling"),
         ((5, 2, 8, 2), {"grad_optimizer": "lbfgs"}, "grad_optimizer"),
         ((5, 2, 8, 2), {"grad_candidates": 3}, "grad_candidates"),
     ],

@@ -97,3 +97,16 @@ def test_pointnet_gradients_reach_every_parameter():
 def test_pointnet_rejects_bad_clouds(cloud, error, match):
     with pytest.raises(error, match=match):
         _small()(cloud)
+
+
+@pytest.mark.parametrize("latents, sees_color", [("deformation", False), ("both", False), ("deformation", True)])
+def test_embed_equals_the_forward_embedding(latents, sees_color):
+    torch.manual_seed(0)
+    enc = PointNetEncoder(point_dims=(16, 32), head_dims=(16,), embedding_latents=latents,
+                          geometry_sees_color=sees_color)
+    clouds = torch.rand(5, 200, 6)
+    enc.fit_embedding_normalization(clouds)
+    assert float(enc.embedding_scale) != 1.0
+    with torch.no_grad():
+        assert torch.allclose(enc.embed(clouds), enc(clouds)[0], atol=1e-6)
+        assert torch.allclose(enc.embed(clouds[0]), enc(clouds[0])[0], atol=1e-6)

@@ -52,6 +52,8 @@ def test_added_key_is_rejected_by_validation():
         ("checkpoint_every=-1", "checkpoint_every: expected a number >= 0"),
         ("dynamics.future_relabel_fraction=0.6", "expected at most 1"),
         ("planning.objective=distance", "planning.objective: expected one of"),
+        ("planning.bound_handling=wrap", "planning.bound_handling: expected one of"),
+        ("planning.init_std=0", "planning.init_std: expected a positive fraction"),
     ],
 )
 def test_bad_values_are_named(override, message):

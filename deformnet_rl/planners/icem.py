@@ -206,6 +206,12 @@ class ICEMPlanner(MPCPlannerBase):
         alpha (float): momentum of the mean/std update, in ``[0, 1)``. Default ``0.1`` (reference).
         init_std (float): initial std as a fraction of the half-range ``(high - low) / 2`` of the bounds.
             Default ``0.5`` (reference ``init_std``; mbrl-lib's ``(high - low)^2 / 16`` variance is the same).
+        bound_handling (str): how samples meet the action bounds. ``"clip"`` (default, the reference code and
+            mbrl-lib): samples are clipped into the bounds and the distribution is fitted to the clipped elites.
+            ``"project"``: the distribution lives unconstrained; each sample is clipped only to be evaluated
+            and executed, the mean and std are fitted to the unclipped elites (as pytorch_icem, which clips
+            in its dynamics), and the mean may pass a bound by at most the initial std. An optimum on a
+            bound is then reached by moving the mean past it rather than by shrinking the std against it.
         shift_elites (bool): reuse the previous call's elites, shifted. Default ``True`` (reference).
         use_mean_actions (bool): evaluate the mean at the last iteration. Default ``True`` (reference).
         execute (str): ``"best"`` (default, reference) or ``"mean"``.
@@ -261,6 +267,7 @@ class ICEMPlanner(MPCPlannerBase):
         keep_elites_fraction: float = 0.3,
         alpha: float = 0.1,
         init_std: float = 0.5,
+        bound_handling: str = "clip",
         shift_elites: bool = True,
         use_mean_actions: bool = True,
         execute: str = "best",
@@ -291,6 +298,8 @@ class ICEMPlanner(MPCPlannerBase):
             raise ValueError(f"alpha: expected a momentum in [0, 1), got {alpha!r}")
         if not (math.isfinite(init_std) and init_std > 0):
             raise ValueError(f"init_std: expected a positive fraction of the half-range, got {init_std!r}")
+        if bound_handling not in ("clip", "project"):
+            raise ValueError(f"bound_handling: expected 'clip' or 'project', got {bound_handling!r}")
         if execute not in ("best", "mean"):
             raise ValueError(f"execute: expected 'best' or 'mean', got {execute!r}")
         if isinstance(grad_steps, bool) or not isinstance(grad_steps, int) or grad_steps < 0:
@@ -309,6 +318,7 @@ class ICEMPlanner(MPCPlannerBase):
         self.keep_elites_fraction = float(keep_elites_fraction)
         self.alpha = float(alpha)
         self.init_std = float(init_std)
+        self.bound_handling = bound_handling
         self.shift_elites = bool(shift_elites)
         self.use_mean_actions = bool(use_mean_actions)
         self.execute = execute
@@ -379,7 +389,18 @@ class ICEMPlanner(MPCPlannerBase):
         )
         eps = eps.transpose(-1, -2).reshape(*batch, num, self.planning_horizon, *self._action_shape)
         samples = mean.unsqueeze(len(batch)) + std.unsqueeze(len(batch)) * eps
-        return torch.maximum(torch.minimum(samples, self._high), self._low)
+        return samples if self.bound_handling == "project" else self._clip(samples)
+
+    def _clip(self, actions: torch.Tensor) -> torch.Tensor:
+        return torch.maximum(torch.minimum(actions, self._high), self._low)
+
+    def _limit_mean(self, mean: torch.Tensor) -> torch.Tensor:
+        """``project``: the unclipped mean may pass a bound by at most the initial std, so that a mean
+        parked beyond a bound still has samples inside the box once the optimum leaves the bound."""
+        if self.bound_handling != "project":
+            return mean
+        margin = self.init_std * (self._high - self._low) / 2
+        return torch.maximum(torch.minimum(mean, self._high + margin), self._low - margin)
 
     def _population_size(self, i: int) -> int:
         n = int(self.num_candidates * self.population_decay ** (-i))
@@ -527,7 +548,7 @@ class ICEMPlanner(MPCPlannerBase):
         def per_candidate(mask: torch.Tensor) -> torch.Tensor:
             return mask.reshape(*mask.shape, *([1] * (1 + a_nd)))
 
-        best_seq = mean.clone()
+        best_seq = self._clip(mean)
         best_ret = torch.full(batch, -math.inf, dtype=torch.float64, device=mean.device)
         kept: tuple[torch.Tensor, torch.Tensor] | None = None
         trajectories = 0
@@ -539,7 +560,7 @@ class ICEMPlanner(MPCPlannerBase):
                 samples.select(k_dim, 0).copy_(mean)
             if i == 0 and shifted_elites is not None:
                 samples = torch.cat([samples, shifted_elites], k_dim)
-            returns = self._evaluate(root, samples)
+            returns = self._evaluate(root, samples if self.bound_handling == "clip" else self._clip(samples))
             trajectories += samples.shape[k_dim]
             if kept is not None:
                 samples = torch.cat([samples, kept[0]], k_dim)
@@ -557,10 +578,10 @@ class ICEMPlanner(MPCPlannerBase):
             # Momentum update of the sampling distribution (reference ``update_distributions``).
             new_mean = elites.mean(k_dim)
             new_std = elites.std(k_dim, correction=0)
-            mean = self.alpha * mean + (1 - self.alpha) * new_mean
+            mean = self._limit_mean(self.alpha * mean + (1 - self.alpha) * new_mean)
             std = self.alpha * std + (1 - self.alpha) * new_std
             improved = top_ret.select(k_dim, 0) > best_ret
-            best_seq = torch.where(per_candidate(improved), elites.select(k_dim, 0), best_seq)
+            best_seq = torch.where(per_candidate(improved), self._clip(elites.select(k_dim, 0)), best_seq)
             best_ret = torch.where(improved, top_ret.select(k_dim, 0), best_ret)
             kept = (elites.narrow(k_dim, 0, self.num_kept_elites), elite_ret.narrow(k_dim, 0, self.num_kept_elites))
             if self.return_threshold is not None and bool((best_ret >= self.return_threshold).all()):
@@ -571,8 +592,8 @@ class ICEMPlanner(MPCPlannerBase):
 
         reached = self.return_threshold is not None and bool((best_ret >= self.return_threshold).all())
         if self.execute == "mean":
-            chosen = mean
-            chosen_ret = self._evaluate(root, mean.unsqueeze(k_dim)).select(k_dim, 0)
+            chosen = self._clip(mean)
+            chosen_ret = self._evaluate(root, chosen.unsqueeze(k_dim)).select(k_dim, 0)
             self.last_num_trajectories += 1
             if self.grad_steps > 0 and not reached:
                 refined, refined_ret = self._refine(root, mean.unsqueeze(k_dim), chosen_ret.unsqueeze(k_dim))

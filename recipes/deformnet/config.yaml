@@ -87,6 +87,8 @@ planning:
   num_candidates: 64
   top_k: 8
   gradient_steps: 2          # iCEM gradient refinement (0: off)
+  init_std: 0.5              # iCEM initial std, fraction of the action half-range (ICEMPlanner's init_std)
+  bound_handling: clip       # clip | project: how iCEM's samples meet the action bounds (ICEMPlanner)
   return_threshold: null     # stop planning early once the predicted return exceeds it
   # embedding_distance: -|e^ - e_g| summed over the plan (measured best here, README "Does it learn?") |
   # sum: summed reward-head predictions | terminal: the reward head's cost of the final state (eq. 1)

@@ -114,6 +114,7 @@ def validate_config(cfg: DictConfig) -> None:
         "evaluation.goal_split": ("train", "test", "all"),
         "planning.objective": ("sum", "terminal", "embedding_distance"),
         "planning.imagine_mode": ("sample", "mode"),
+        "planning.bound_handling": ("clip", "project"),
         "dynamics.embedding_latents": ("deformation", "both"),
     }
     for key, allowed in choices.items():
@@ -132,6 +133,9 @@ def validate_config(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
             raise ValueError(f"{key}: expected a number >= 0, got {value!r}")
+    init_std = cfg.planning.init_std
+    if not isinstance(init_std, (int, float)) or isinstance(init_std, bool) or not init_std > 0:
+        raise ValueError(f"planning.init_std: expected a positive fraction of the action half-range, got {init_std!r}")
     if cfg.dynamics.relabel_fraction + cfg.dynamics.future_relabel_fraction > 1:
         raise ValueError("dynamics.relabel_fraction + dynamics.future_relabel_fraction: expected at most 1, got "
                          f"{cfg.dynamics.relabel_fraction + cfg.dynamics.future_relabel_fraction}")
@@ -251,7 +255,7 @@ def make_planner(cfg: DictConfig, world_model: DeformNetWorldModel, action_spec)
     if cfg.planner == "icem":
         return ICEMPlanner(latent_env, p.horizon, p.optim_steps, p.num_candidates, p.top_k,
                            grad_steps=p.gradient_steps, return_threshold=p.return_threshold,
-                           seed=cfg.seed)
+                           init_std=p.init_std, bound_handling=p.bound_handling, seed=cfg.seed)
     if cfg.planner == "cem":
         return CEMPlanner(latent_env, p.horizon, p.optim_steps, p.num_candidates, p.top_k)
     if cfg.planner == "mppi":
@@ -281,7 +285,8 @@ def make_oracle_policy(cfg: DictConfig, env, *, required: bool = True):
     p = cfg.planning
     return SimOraclePolicy(raw.oracle_dynamics(), env.action_spec, planning_horizon=p.horizon,
                            optim_steps=p.optim_steps, num_candidates=p.num_candidates, top_k=p.top_k,
-                           grad_steps=p.gradient_steps, seed=cfg.seed)
+                           grad_steps=p.gradient_steps, init_std=p.init_std, bound_handling=p.bound_handling,
+                           seed=cfg.seed)
 
 
 def make_policy(cfg: DictConfig, encoder, world_model, env):
@@ -328,21 +333,23 @@ def refresh_embeddings(buffer: TensorDictReplayBuffer, encoder: PointNetEncoder,
     n = len(storage)
     was_training = encoder.training
     encoder.eval()
+    clouds = ("point_cloud", "goal_point_cloud", ("next", "point_cloud"))
     if n >= 2:
         encoder.fit_embedding_normalization(storage[torch.arange(n)]["point_cloud"])
-    for start in range(0, n, chunk):
-        idx = torch.arange(start, min(n, start + chunk))
-        td = storage[idx]
-        update = TensorDict(
-            {
-                "embedding": encoder(td["point_cloud"])[0],
-                "goal_embedding": encoder(td["goal_point_cloud"])[0],
-                ("next", "embedding"): encoder(td["next", "point_cloud"])[0],
-            },
-            batch_size=[len(idx)],
-        )
-        td.update(update)
-        storage.set(idx, td, set_cursor=False)  # an in-place update, not a new write
+    with torch.no_grad():
+        for start in range(0, n, chunk):
+            idx = torch.arange(start, min(n, start + chunk))
+            td = storage[idx]
+            update = TensorDict(
+                {
+                    "embedding": encoder.embed(td["point_cloud"]),
+                    "goal_embedding": encoder.embed(td["goal_point_cloud"]),
+                    ("next", "embedding"): encoder.embed(td["next", "point_cloud"]),
+                },
+                batch_size=[len(idx)],
+            )
+            td.update(update)
+            storage.set(idx, td.exclude(*clouds), set_cursor=False)  # in place; the clouds are unchanged
     encoder.train(was_training)
 
 

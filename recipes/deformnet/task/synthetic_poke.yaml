@@ -18,12 +18,14 @@ env:
   num_points: 512
   bounds: [[-0.06, -0.06, 0.001], [0.06, 0.06, 0.05]]
 collect:
-  random_trajectories: 200
+  random_trajectories: 600
+  rounds: 0                # the budget goes to random data: 600 random trajectories beat 200 + an MPC round
 representation:
   near: 0.05
   far: 0.3
   updates: 300
 dynamics:
+  batch_size: 64           # per-update cost is overhead-bound on the CPU: 4x the batch costs about the same
   sequence_length: 2
   updates: 3000
 evaluation:
