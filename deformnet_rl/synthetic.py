@@ -57,6 +57,12 @@ _MIN_HIT = 1e-9
 
 
 def _triple(value, name: str) -> tuple[float, float, float]:
+    if type(value) is tuple and len(value) == 3 and all(type(x) is float for x in value):
+        # fast path for the common case (a scene of hundreds of particle spheres is rebuilt every frame):
+        # the same checks as below without a tensor round trip
+        if not all(math.isfinite(x) for x in value):
+            raise ValueError(f"{name}: non-finite entries (NaN/inf) in {list(value)}")
+        return value
     t = as_float_tensor(value, name).to(torch.float64)
     if t.shape != (3,):
         raise ValueError(f"{name}: expected 3 values, got shape {tuple(t.shape)}")
@@ -256,7 +262,7 @@ def _ray_box(o: torch.Tensor, d: torch.Tensor, s: Box) -> tuple[torch.Tensor, to
     return t, n
 
 
-def _ray_spheres(o: torch.Tensor, d: torch.Tensor, spheres: list, chunk: int = 64):
+def _ray_spheres(o: torch.Tensor, d: torch.Tensor, spheres: list, chunk: int = 256):
     """Nearest hit over many spheres at once: ``(t (...,), normals (..., 3), colors (..., 3))``.
 
     Same maths as :func:`_ray_sphere`, vectorised over ``chunk`` spheres at a time: a scene of a few
@@ -266,10 +272,11 @@ def _ray_spheres(o: torch.Tensor, d: torch.Tensor, spheres: list, chunk: int = 6
     best_n = torch.zeros_like(o)
     best_c = torch.zeros_like(o)
     a = (d * d).sum(-1)[..., None]
+    centers = o.new_tensor([s.center for s in spheres])  # (S, 3)
+    radii = o.new_tensor([s.radius for s in spheres])  # (S,)
+    colors = o.new_tensor([s.color for s in spheres])  # (S, 3)
     for start in range(0, len(spheres), chunk):
-        group = spheres[start:start + chunk]
-        c = o.new_tensor([s.center for s in group])  # (S, 3)
-        r = o.new_tensor([s.radius for s in group])  # (S,)
+        c, r, colors_c = centers[start:start + chunk], radii[start:start + chunk], colors[start:start + chunk]
         oc = o[..., None, :] - c  # (..., S, 3)
         b = (d[..., None, :] * oc).sum(-1)
         cc = (oc * oc).sum(-1) - r**2
@@ -284,7 +291,7 @@ def _ray_spheres(o: torch.Tensor, d: torch.Tensor, spheres: list, chunk: int = 6
         n = (p - c[idx]) / r[idx][..., None]
         best_t = torch.where(closer, t_min, best_t)
         best_n = torch.where(closer[..., None], n, best_n)
-        best_c = torch.where(closer[..., None], o.new_tensor([s.color for s in group])[idx], best_c)
+        best_c = torch.where(closer[..., None], colors_c[idx], best_c)
     return best_t, best_n, best_c
 
 

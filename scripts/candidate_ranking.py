@@ -2,6 +2,7 @@
 
 Usage:
     python scripts/candidate_ranking.py results/<synthetic_poke run>/checkpoint.pt [--grid 11]
+    python scripts/candidate_ranking.py results/<run>/checkpoint.pt --grid 21 --closed-loop [--scorers model]
 
 From the task's start state it takes a grid of single pokes, computes each one's true next state with the
 poke rule and its true cost against every train and test goal, and compares, per goal:
@@ -16,6 +17,13 @@ For each it prints the Spearman correlation with ``-cost`` and the true cost of 
 fraction of the No-op cost (below 1: that poke is better than doing nothing), beside the best and mean
 poke. It also prints the imagined embedding's squared error against predicting the mean next embedding
 and against copying the start one. Only SyntheticPoke has the cheap true model this needs.
+
+``--closed-loop`` then runs greedy one-step MPC over the same grid for ``env.max_steps`` steps from the start,
+per goal, with three scorers of a candidate poke, and prints each one's final CD over No-op's: ``truth``
+(its true cost: the ceiling of this planner), ``encoder`` (the distance of the *true* next state's
+embedding to the goal's: a perfect dynamics model under the learned encoder) and ``model`` (the imagined
+embedding's distance, as the recipe plans). The gap between ``encoder`` and ``model`` is the dynamics
+rung's; between ``truth`` and ``encoder`` the encoder's.
 """
 from __future__ import annotations
 

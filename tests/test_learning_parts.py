@@ -280,3 +280,32 @@ def test_diagnostics_reject_an_empty_heldout_set_and_an_unknown_goal_split():
         env.goal_cost(env._initial, "nowhere")
     with pytest.raises(ValueError, match="empty"):
         GoalRelabeler().set_pool(torch.zeros(0, 3), torch.zeros(4, 0))
+
+
+def test_refresh_embeddings_writes_the_encoders_embeddings_and_keeps_everything_else(tmp_path):
+    from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+
+    from deformnet_recipes.deformnet.deformnet_utils import refresh_embeddings
+
+    torch.manual_seed(0)
+    enc = PointNetEncoder(point_dims=(16, 32), head_dims=(16,), embedding_latents="deformation")
+    n, e = 10, enc.embedding_dim
+    data = TensorDict({"point_cloud": torch.rand(n, 50, 6), "goal_point_cloud": torch.rand(n, 50, 6),
+                       "embedding": torch.zeros(n, e), "goal_embedding": torch.zeros(n, e),
+                       "action": torch.rand(n, 2),
+                       "next": TensorDict({"point_cloud": torch.rand(n, 50, 6), "embedding": torch.zeros(n, e)}, [n])},
+                      [n])
+    buffer = TensorDictReplayBuffer(storage=LazyMemmapStorage(20, scratch_dir=tmp_path), batch_size=4)
+    buffer.extend(data.clone())
+    refresh_embeddings(buffer, enc)
+    stored = buffer.storage[torch.arange(n)]
+    with torch.no_grad():
+        assert torch.allclose(stored["embedding"], enc(data["point_cloud"])[0], atol=1e-6)
+        assert torch.allclose(stored["goal_embedding"], enc(data["goal_point_cloud"])[0], atol=1e-6)
+        assert torch.allclose(stored["next", "embedding"], enc(data["next", "point_cloud"])[0], atol=1e-6)
+    # fitted standardisation: the stored embeddings have zero mean and unit RMS
+    assert abs(float(stored["embedding"].mean())) < 1e-5
+    assert abs(float(stored["embedding"].pow(2).mean().sqrt()) - 1.0) < 1e-4
+    for key in ("point_cloud", "goal_point_cloud", "action", ("next", "point_cloud")):
+        assert torch.equal(stored[key], data[key])
+    assert len(buffer) == n
