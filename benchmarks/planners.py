@@ -21,10 +21,19 @@ planner call split into model compute (world-model forward calls), TorchRL rollo
 ``env.rollout`` but outside the model) and the planner's own work (the rest). The plot goes to
 ``docs/figures/planners_cost_vs_samples.png``.
 
+``--peers``: ICEMPlanner (its defaults, and ``bound_handling="project", init_std=1.0``) beside mbrl-lib's
+``ICEMOptimizer`` and pytorch_icem's ``iCEM`` (``make bench-peers`` installs both), closed loop for 12 MPC
+steps with horizon 10 and 4 iterations per call, on four problems with asymmetric action bounds whose
+optimum sits on a bound, at 48 to 3,072 trajectory evaluations per call (each planner's population chosen
+so that its own count matches; the count printed is measured on the model). It prints each cell's return
+and gap to the best known return (the best cell, or a long reference run), the time per call, and the
+targets: ICEMPlanner's mean return >= the better peer's in every cell, its time per call <= 1.5x mbrl-lib's.
+
 Usage::
 
     .venv/bin/python benchmarks/planners.py              # both problems, 5 seeds
     .venv/bin/python benchmarks/planners.py --quick      # a smaller grid, 2 seeds, for a smoke run
+    .venv/bin/python benchmarks/planners.py --peers      # against mbrl-lib and pytorch_icem (~2 min)
 """
 from __future__ import annotations
 

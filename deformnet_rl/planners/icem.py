@@ -144,7 +144,8 @@ class ICEMPlanner(MPCPlannerBase):
 
     1. sample ``N_i = max(int(num_candidates * population_decay**-i), 2 * top_k)`` (capped at
        ``num_candidates``) action sequences ``clip(mean + std * eps)``, where ``eps`` is coloured noise with
-       exponent ``noise_beta`` along the time axis, and clipping is into the action spec's bounds;
+       exponent ``noise_beta`` along the time axis, and clipping is into the action spec's bounds (with
+       ``bound_handling="project"`` the samples stay unclipped and are clipped only to be evaluated);
     2. at ``i = 0`` add the ``ceil(keep_elites_fraction * top_k)`` best elites of the previous call, shifted
        one step in time (their new last step drawn from the distribution), if ``shift_elites``; at ``i > 0``
        add the same number of best elites of the previous iteration with their known returns (not

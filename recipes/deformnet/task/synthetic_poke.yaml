@@ -5,7 +5,8 @@
 # the learning benchmark's budget (the whole run in under 10 min on 2 cores), 20 test episodes.
 # Measured (README, "Does it learn?"): with 40 trajectories even a plain MLP from the poke to the next
 # embedding did no better than predicting the mean; with 512 fused points instead of 256 the stored
-# state nearest to the `front` goal in embedding space is the goal's own state (with 256 it was not).
+# state nearest to the `front` goal in embedding space is the goal's own state (with 256 it was not);
+# 600 random trajectories and no MPC round took DeformNet from 1.15x to 0.77x the No-op cost (561 s).
 task:
   name: synthetic_poke
   env_id: DeformNet/SyntheticPoke-v0
