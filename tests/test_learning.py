@@ -1,4 +1,8 @@
-"""The chain learns: on SyntheticPoke the recipe's defaults beat doing nothing (slow: a few minutes)."""
+"""The chain learns: on SyntheticPoke the recipe's defaults beat doing nothing (slow: about 10 minutes).
+
+Measured in two runs of these defaults (README, "Does it learn?"): removed +0.28 [+0.15, +0.43] and +0.23
+[+0.08, +0.36] of the No-op cost; the interval's lower end is what this asserts above zero.
+"""
 import json
 
 import numpy as np
@@ -9,8 +13,6 @@ from deformnet_recipes.deformnet import deformnet
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="DeformNet does not beat No-op on SyntheticPoke yet (README: 'Does it "
-                   "learn?'); strict, so this fails loudly the day it starts passing and the marker must go")
 def test_deformnet_beats_noop_on_synthetic_poke_test_goals(tmp_path):
     with initialize_config_module(config_module="deformnet_recipes.deformnet", version_base="1.3"):
         cfg = compose(config_name="config", overrides=["task=synthetic_poke", "seed=0", "logger.backend=none",
