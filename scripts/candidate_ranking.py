@@ -55,6 +55,9 @@ def main() -> None:
     parser.add_argument("--scorers", default="truth,encoder,model",
                         help="closed-loop scorers, comma-separated, of truth, encoder, model")
     args = parser.parse_args()
+    unknown = sorted(set(args.scorers.split(",")) - {"truth", "encoder", "model"})
+    if unknown:
+        parser.error(f"--scorers: unknown scorer(s) {unknown}; expected a comma-separated subset of truth, encoder, model")
     state = load_checkpoint(args.checkpoint)
     cfg = checkpoint_config(state)
     if cfg.task.name != "synthetic_poke":
@@ -76,15 +79,9 @@ def main() -> None:
     grid = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
     p0 = torch.from_numpy(raw._initial).double()
     particles = [poke(p0, a.double()) for a in grid]
-    clouds = []
-    for p in particles:
-        raw._particles = p.float().numpy()
-        views = raw._observe()
-        clouds.append(fusion(TensorDict({k: torch.as_tensor(views[k]) for k in
-                                         ("rgb", "depth", "intrinsics", "extrinsics")}, []))["point_cloud"])
+    true_next = _embed_particles(raw, fusion, encoder, particles)
     n = len(grid)
     with torch.no_grad():
-        true_next = encoder(torch.stack(clouds))[0]
         e0 = encoder(start["point_cloud"][None])[0][0]
         _, s0, b0 = world_model.initial_posterior(e0)
         _, _, b1 = world_model.prior(s0.expand(n, -1), b0.expand(n, -1), grid)
@@ -120,7 +117,8 @@ def main() -> None:
 
 
 def _embed_particles(raw, fusion, encoder, particles: torch.Tensor) -> torch.Tensor:
-    """The encoder's embedding of the views of each state in ``particles (n, P, 3)`` (default lighting)."""
+    """The encoder's embedding of the fused views of each state in ``particles`` (``(n, P, 3)`` or a list of
+    ``(P, 3)``), rendered under the env's current lighting."""
     clouds = []
     for p in particles:
         raw._particles = p.float().numpy()
