@@ -108,13 +108,25 @@ def nerf_diagnostics(encoder, renderer: NeRFRenderer, point_cloud, rgb, depth, i
     }
 
 
-def pairwise_chamfer(particles_a, particles_b) -> np.ndarray:
-    """``(A, B)`` Chamfer distances (metres) between every pair of two stacks of particle sets."""
+def pairwise_chamfer(particles_a, particles_b, chunk_elements: int = 8_000_000) -> np.ndarray:
+    """``(A, B)`` Chamfer distances (metres) between every pair of two stacks of particle sets.
+
+    The same value as :func:`deformnet_rl.metrics.chamfer_distance` for each pair (float64, exact
+    differences, no ``|a|^2 + |b|^2 - 2ab`` expansion), computed as batched ``torch.cdist`` blocks of at
+    most ``chunk_elements`` distances instead of one k-d tree pair at a time: for the relabeling pool
+    (thousands of stored states against 64 goals of a few hundred particles) that was the slow part.
+    """
     a = torch.as_tensor(particles_a, dtype=torch.float64)
     b = torch.as_tensor(particles_b, dtype=torch.float64)
+    if a.ndim != 3 or b.ndim != 3 or a.shape[-1] != 3 or b.shape[-1] != 3:
+        raise ValueError(f"pairwise_chamfer: expected two (n, P, 3) stacks, got {tuple(a.shape)} and {tuple(b.shape)}")
     out = np.empty((a.shape[0], b.shape[0]))
+    rows = max(1, chunk_elements // max(1, a.shape[1] * b.shape[1]))
     for j in range(b.shape[0]):
-        out[:, j] = chamfer_distance(a, b[j][None].expand(a.shape[0], -1, -1)).numpy()
+        for start in range(0, a.shape[0], rows):
+            block = a[start:start + rows]
+            d = torch.cdist(block, b[j].expand(block.shape[0], -1, -1), compute_mode="donot_use_mm_for_euclid_dist")
+            out[start:start + rows, j] = (d.amin(-1).mean(-1) + d.amin(-2).mean(-1)).numpy()
     return out
 
 

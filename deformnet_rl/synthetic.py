@@ -262,24 +262,30 @@ def _ray_box(o: torch.Tensor, d: torch.Tensor, s: Box) -> tuple[torch.Tensor, to
     return t, n
 
 
-def _ray_spheres(o: torch.Tensor, d: torch.Tensor, spheres: list, chunk: int = 256):
+def _ray_spheres(o: torch.Tensor, d: torch.Tensor, spheres: list, chunk: int = 1024):
     """Nearest hit over many spheres at once: ``(t (...,), normals (..., 3), colors (..., 3))``.
 
-    Same maths as :func:`_ray_sphere`, vectorised over ``chunk`` spheres at a time: a scene of a few
-    hundred particle spheres then costs a few tensor ops instead of one Python iteration per sphere.
+    Same maths as :func:`_ray_sphere`, vectorised over ``chunk`` spheres at a time, with the ray-sphere
+    products ``d . (o - c)`` and ``|o - c|^2`` expanded into matrix products (``d . o - d @ c^T``,
+    ``|o|^2 - 2 o @ c^T + |c|^2``) so that no ``(rays, spheres, 3)`` tensor is built: a scene of a few
+    hundred particle spheres then costs a few matrix products instead of one Python iteration per sphere.
+    In float64 the expansion loses nothing that matters at these scales (|o|^2 ~ 1e-2, r^2 ~ 1e-5).
     """
+    shape = o.shape[:-1]
+    o, d = o.reshape(-1, 3), d.reshape(-1, 3)
     best_t = torch.full(o.shape[:-1], math.inf, dtype=o.dtype, device=o.device)
     best_n = torch.zeros_like(o)
     best_c = torch.zeros_like(o)
-    a = (d * d).sum(-1)[..., None]
+    a = (d * d).sum(-1)[:, None]
+    do = (d * o).sum(-1)[:, None]
+    oo = (o * o).sum(-1)[:, None]
     centers = o.new_tensor([s.center for s in spheres])  # (S, 3)
     radii = o.new_tensor([s.radius for s in spheres])  # (S,)
     colors = o.new_tensor([s.color for s in spheres])  # (S, 3)
     for start in range(0, len(spheres), chunk):
         c, r, colors_c = centers[start:start + chunk], radii[start:start + chunk], colors[start:start + chunk]
-        oc = o[..., None, :] - c  # (..., S, 3)
-        b = (d[..., None, :] * oc).sum(-1)
-        cc = (oc * oc).sum(-1) - r**2
+        b = do - d @ c.T  # (N, S): d . (o - c)
+        cc = oo - 2.0 * (o @ c.T) + ((c * c).sum(-1) - r**2)  # |o - c|^2 - r^2
         disc = b * b - a * cc
         sq = torch.sqrt(disc.clamp_min(0.0))
         t_near, t_far = (-b - sq) / a, (-b + sq) / a
@@ -292,7 +298,7 @@ def _ray_spheres(o: torch.Tensor, d: torch.Tensor, spheres: list, chunk: int = 2
         best_t = torch.where(closer, t_min, best_t)
         best_n = torch.where(closer[..., None], n, best_n)
         best_c = torch.where(closer[..., None], colors_c[idx], best_c)
-    return best_t, best_n, best_c
+    return best_t.reshape(shape), best_n.reshape(*shape, 3), best_c.reshape(*shape, 3)
 
 
 def _intersect(shapes, o, d) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

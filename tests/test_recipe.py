@@ -27,7 +27,7 @@ TINY = [
     "representation.deformation_dim=16",
     "representation.appearance_dim=8",
     "dynamics.updates=6",
-    "dynamics.refresh_every=3",
+    "train_block=3",
     "dynamics.batch_size=2",
     "dynamics.sequence_length=2",
     "dynamics.belief_dim=16",
@@ -106,7 +106,7 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
 
 def test_recipe_resumes_after_sigkill_without_losing_or_repeating_work(tmp_path):
     overrides = [*TINY, f"output_dir={tmp_path}", "representation.updates=40", "dynamics.updates=40",
-                 "dynamics.refresh_every=5", "evaluation.episodes=1", "collect.rounds=0", "checkpoint_every=0"]
+                 "train_block=5", "evaluation.episodes=1", "collect.rounds=0", "checkpoint_every=0"]
     cmd = [sys.executable, "-m", "deformnet_recipes.cli", "train", *overrides]
     env = {**os.environ, "HYDRA_FULL_ERROR": "1"}
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)

@@ -2,9 +2,10 @@
 import pytest
 from hydra import compose, initialize_config_module
 from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError
 
-from deformnet_recipes.deformnet.deformnet_utils import validate_config
+from deformnet_recipes.deformnet.deformnet_utils import checkpoint_config, validate_config
 
 TASKS = ["pinch", "poke", "write", "push", "pile", "transport"]
 
@@ -54,9 +55,21 @@ def test_added_key_is_rejected_by_validation():
         ("planning.objective=distance", "planning.objective: expected one of"),
         ("planning.bound_handling=wrap", "planning.bound_handling: expected one of"),
         ("planning.init_std=0", "planning.init_std: expected a positive fraction"),
+        ("train_block=0", "train_block: expected a positive integer"),
+        ("dynamics.lambda_kl=-0.5", "dynamics.lambda_kl: expected a number >= 0"),
+        ("dynamics.lambda_embedding=-1", "dynamics.lambda_embedding: expected a number >= 0"),
     ],
 )
 def test_bad_values_are_named(override, message):
     cfg = _compose([override])
     with pytest.raises(ValueError, match=message):
         validate_config(cfg)
+
+
+def test_a_checkpoint_written_before_a_key_rename_still_loads_and_validates():
+    cfg = OmegaConf.to_container(_compose(["task=synthetic_poke"]), resolve=True)
+    cfg.pop("train_block")
+    cfg["dynamics"]["refresh_every"] = 7  # the key's old name
+    loaded = checkpoint_config({"config": cfg})
+    validate_config(loaded)
+    assert loaded.train_block == 7 and "refresh_every" not in loaded.dynamics

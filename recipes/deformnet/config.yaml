@@ -11,7 +11,8 @@ seed: 0
 device: cpu              # torch device for the models; the simulator's is env.sim_device
 output_dir: results/${run_name}
 resume: false            # continue from output_dir/checkpoint.pt (after a crash or kill)
-checkpoint_every: 60     # seconds of training between checkpoints (0: after every refresh block)
+checkpoint_every: 60     # seconds of collection or training between checkpoints (0: after every trajectory / block)
+train_block: 50          # updates between checkpoint checks; each round trains the representation, then the dynamics
 planner: icem            # icem | cem | mppi | random | sim_oracle (iCEM on the true simulator, synthetic_poke)
 
 task:
@@ -71,7 +72,6 @@ dynamics:
   lr: 6.0e-4
   kl_alpha: 0.8
   free_nats: 1.0
-  refresh_every: 50          # re-encode the buffer's embeddings with the newest encoder every N updates
   reward_scale: 100.0         # rewards (negative costs, metres) x this: unit-variance NLL then fits cm
   relabel_fraction: 0.5      # share of sequences whose goal is a stored state (hindsight; CD tasks only)
   relabel_goals: 64          # size of the pool of stored states used as relabeled goals
@@ -79,6 +79,8 @@ dynamics:
   action_frequencies: 0      # positional encoding of the action in the recurrent model (0: raw)
   reward_compare: true       # reward head also reads e^ - e_g (predicted embedding against the goal's)
   lambda_prior: 0.0          # weight of one-step prior predictions of embedding and reward (0: eq. 4 only)
+  lambda_embedding: 1.0      # weight of eq. (4)'s embedding term (a unit-variance Gaussian's NLL x 2)
+  lambda_kl: 1.0             # weight of eq. (4)'s balanced KL term
   log_every: 50
 
 planning:

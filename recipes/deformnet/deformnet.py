@@ -90,14 +90,19 @@ def update_goal_pool(relabeler: GoalRelabeler, storage, pool: int, seed: int, co
 
 
 def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: int, progress: dict, desc: str,
-            on_batch) -> None:
-    """Collect ``episodes`` trajectories with a TorchRL ``Collector`` into ``buffer`` (one per batch)."""
+            checkpoint, checkpoint_every: float) -> None:
+    """Collect ``episodes`` trajectories with a TorchRL ``Collector`` into ``buffer`` (one per batch).
+
+    ``checkpoint()`` runs every ``checkpoint_every`` seconds and once at the end: a checkpoint is a full
+    model + optimizer dump (tens of MB), which after every trajectory cost more than the trajectory.
+    """
     done_before = progress["collected"]
     remaining = episodes - done_before
     if remaining <= 0:
         return
     collector = Collector(env, policy, frames_per_batch=max_steps, total_frames=remaining * max_steps,
                           split_trajs=False, reset_at_each_iter=True)
+    last_checkpoint = time.perf_counter()
     with tqdm(total=episodes, initial=done_before, desc=desc, unit="traj") as bar:
         for batch in collector:
             batch = batch.exclude(*UNSTORED_KEYS)
@@ -108,8 +113,11 @@ def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: i
             buffer.extend(with_embedding_slots(batch.cpu(), embedding_dim, first_index=len(buffer)))
             progress["collected"] += 1
             bar.update(1)
-            on_batch()
+            if time.perf_counter() - last_checkpoint >= checkpoint_every:
+                checkpoint()
+                last_checkpoint = time.perf_counter()
     collector.shutdown()
+    checkpoint()
 
 
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
@@ -201,7 +209,7 @@ def main(cfg: DictConfig) -> dict:
     t0 = time.perf_counter()
     if progress["round"] == 0:
         collect(env, None, cfg.collect.random_trajectories, max_steps, sequences, emb_dim, progress,
-                "collect (random)", checkpoint)
+                "collect (random)", checkpoint, cfg.checkpoint_every)
     mark("collect_random", t0)
 
     # -- held-out data for the diagnostics: random trajectories never stored, and the goals of both splits
@@ -237,13 +245,15 @@ def main(cfg: DictConfig) -> dict:
             policy = make_policy(cfg, encoder.eval(), world_model.eval(), env)
             mpc_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if policy is not None else env
             collect(mpc_env, policy, target_collected, max_steps, sequences, emb_dim, progress,
-                    f"collect (round {round_}, {cfg.planner})", checkpoint)
+                    f"collect (round {round_}, {cfg.planner})", checkpoint, cfg.checkpoint_every)
             mark("collect_mpc", t0)
 
-        # -- stage 2 + 3: representation and dynamics, embeddings refreshed every `refresh_every` -------
+        # -- stage 2 then 3 (paper Sec. III-C): the representation first, then the dynamics on the frozen
+        # encoder's embeddings, refreshed once the representation is done; `train_block` updates between
+        # checkpoint checks
         rep_target = (round_ + 1) * cfg.representation.updates
         dyn_target = (round_ + 1) * cfg.dynamics.updates
-        block = cfg.dynamics.refresh_every
+        block = cfg.train_block
         encoder.train(), renderer.train(), world_model.train()
         bar = tqdm(total=rep_target + dyn_target, initial=progress["rep_updates"] + progress["dyn_updates"],
                    desc=f"train (round {round_})", unit="update")
@@ -265,13 +275,14 @@ def main(cfg: DictConfig) -> dict:
                     bar.set_postfix(psnr=f"{float(losses['psnr']):.1f}")
             mark("representation", t0)
             t0 = time.perf_counter()
-            if refreshed_for != (progress["rep_updates"], len(sequences)):
-                # only when the encoder or the buffer changed: once the NeRF stage is done, never again
+            # no dynamics while the encoder still trains: its embeddings would be stale at the next refresh
+            n_dyn = 0 if progress["rep_updates"] < rep_target else min(block, dyn_target - progress["dyn_updates"])
+            if n_dyn > 0 and refreshed_for != (progress["rep_updates"], len(sequences)):
+                # only when the encoder or the buffer changed: once per round
                 refresh_embeddings(sequences, encoder)
                 if relabeler.fraction > 0:
                     update_goal_pool(relabeler, sequences.storage, cfg.dynamics.relabel_goals, cfg.seed, pool_cache)
                 refreshed_for = (progress["rep_updates"], len(sequences))
-            n_dyn = min(block, dyn_target - progress["dyn_updates"])
             for _ in range(n_dyn):
                 batch = sequences.sample().reshape(cfg.dynamics.batch_size, cfg.dynamics.sequence_length)
                 batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg.dynamics.reward_scale)

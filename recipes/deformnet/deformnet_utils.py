@@ -89,7 +89,14 @@ def checkpoint_config(state: dict) -> DictConfig:
     reference = OmegaConf.load(CONFIG_DIR / "config.yaml")
     for key in ("defaults", "hydra"):
         reference.pop(key, None)
-    return OmegaConf.merge(reference, OmegaConf.create(state["config"]))
+    saved = OmegaConf.create(state["config"])
+    # renamed keys: checkpoints written before the rename still load
+    refresh_every = OmegaConf.select(saved, "dynamics.refresh_every")
+    if refresh_every is not None:
+        saved.dynamics.pop("refresh_every")
+        if OmegaConf.select(saved, "train_block") is None:
+            saved.train_block = refresh_every
+    return OmegaConf.merge(reference, saved)
 
 
 def validate_config(cfg: DictConfig) -> None:
@@ -124,12 +131,13 @@ def validate_config(cfg: DictConfig) -> None:
     positive = ["collect.random_trajectories", "representation.batch_size", "representation.num_rays",
                 "dynamics.batch_size", "dynamics.sequence_length", "planning.horizon", "planning.optim_steps",
                 "planning.num_candidates", "planning.top_k", "evaluation.episodes", "env.num_points",
-                "env.max_steps"]
+                "env.max_steps", "train_block"]
     for key in positive:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{key}: expected a positive integer, got {value!r}")
-    for key in ("checkpoint_every", "dynamics.future_relabel_fraction", "dynamics.relabel_fraction"):
+    for key in ("checkpoint_every", "dynamics.future_relabel_fraction", "dynamics.relabel_fraction",
+                "dynamics.lambda_embedding", "dynamics.lambda_kl", "dynamics.lambda_prior"):
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
             raise ValueError(f"{key}: expected a number >= 0, got {value!r}")
@@ -243,7 +251,9 @@ def make_losses(cfg: DictConfig, encoder, renderer, world_model) -> tuple[NeRFLo
                          object_ray_fraction=r.object_ray_fraction if r.mask_background else 0.0,
                          depth_weight=r.depth_weight if r.mask_background else 0.0)
     dynamics_loss = DeformNetDynamicsLoss(world_model, kl_alpha=cfg.dynamics.kl_alpha,
-                                          free_nats=cfg.dynamics.free_nats, lambda_prior=cfg.dynamics.lambda_prior)
+                                          free_nats=cfg.dynamics.free_nats, lambda_prior=cfg.dynamics.lambda_prior,
+                                          lambda_embedding=cfg.dynamics.lambda_embedding,
+                                          lambda_kl=cfg.dynamics.lambda_kl)
     return nerf_loss, dynamics_loss
 
 
@@ -312,8 +322,10 @@ def make_replay_buffer(cfg: DictConfig, output_dir: Path) -> tuple[TensorDictRep
     d = cfg.dynamics
     sequences = TensorDictReplayBuffer(
         storage=storage,
+        # cache_values: the trajectory boundaries are found once, not re-read from disk at every sample
+        # (the sampler clears its cache whenever the buffer is extended)
         sampler=SliceSampler(slice_len=d.sequence_length, traj_key=("collector", "traj_ids"),
-                             strict_length=True),
+                             strict_length=True, cache_values=True),
         batch_size=d.batch_size * d.sequence_length,
     )
     frames = TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(),

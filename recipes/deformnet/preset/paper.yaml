@@ -24,7 +24,6 @@ dynamics:
   updates: 1000
   batch_size: 50
   sequence_length: 5
-  refresh_every: 50
 planning:
   horizon: 5
   optim_steps: 50

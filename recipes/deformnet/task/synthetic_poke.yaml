@@ -6,7 +6,9 @@
 # Measured (README, "Does it learn?"): with 40 trajectories even a plain MLP from the poke to the next
 # embedding did no better than predicting the mean; with 512 fused points instead of 256 the stored
 # state nearest to the `front` goal in embedding space is the goal's own state (with 256 it was not);
-# 600 random trajectories and no MPC round took DeformNet from 1.15x to 0.77x the No-op cost (561 s).
+# 600 random trajectories and no MPC round took DeformNet from 1.15x to 0.77x the No-op cost (561 s);
+# 1500 did not help the RSSM further (0.90x) but cost little once collection got 3x faster; with the
+# action encoding and the planner below (chosen on the train goals): 0.79x, the oracle 0.36x (432 s).
 task:
   name: synthetic_poke
   env_id: DeformNet/SyntheticPoke-v0
@@ -19,8 +21,9 @@ env:
   num_points: 512
   bounds: [[-0.06, -0.06, 0.001], [0.06, 0.06, 0.05]]
 collect:
-  random_trajectories: 600
+  random_trajectories: 1500
   rounds: 0                # the budget goes to random data: 600 random trajectories beat 200 + an MPC round
+  buffer_size: 4500        # every frame of the random data (3 per trajectory)
 representation:
   near: 0.05
   far: 0.3
@@ -29,6 +32,11 @@ dynamics:
   batch_size: 64           # per-update cost is overhead-bound on the CPU: 4x the batch costs about the same
   sequence_length: 2
   updates: 3000
+  action_frequencies: 3    # the poke position through a positional encoding: one-step error 18.6 against 23.5 raw
+planning:                  # chosen on the train goals (README): with the true model this reaches 0.01x No-op there
+  horizon: 1
+  optim_steps: 10
+  num_candidates: 128
 evaluation:
   episodes: 20
 diagnostics:
