@@ -21,11 +21,11 @@ import math
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from scipy.stats import spearmanr
 from tensordict import TensorDict
 
 from deformnet_rl import cameras
-from deformnet_rl.metrics import chamfer_distance
 from deformnet_rl.modules.rendering import NeRFRenderer, rays_through_pixels, render_rays
 from deformnet_rl.objectives.nerf_loss import object_mask, validate_views
 
@@ -108,25 +108,26 @@ def nerf_diagnostics(encoder, renderer: NeRFRenderer, point_cloud, rgb, depth, i
     }
 
 
-def pairwise_chamfer(particles_a, particles_b, chunk_elements: int = 8_000_000) -> np.ndarray:
+def pairwise_chamfer(particles_a, particles_b) -> np.ndarray:
     """``(A, B)`` Chamfer distances (metres) between every pair of two stacks of particle sets.
 
-    The same value as :func:`deformnet_rl.metrics.chamfer_distance` for each pair (float64, exact
-    differences, no ``|a|^2 + |b|^2 - 2ab`` expansion), computed as batched ``torch.cdist`` blocks of at
-    most ``chunk_elements`` distances instead of one k-d tree pair at a time: for the relabeling pool
-    (thousands of stored states against 64 goals of a few hundred particles) that was the slow part.
+    The same value as :func:`deformnet_rl.metrics.chamfer_distance` for each pair (exact nearest
+    neighbours from k-d trees), computed with one tree per set instead of two per pair: each set of ``b`` is
+    queried with every point of ``a`` at once and each set of ``a`` with every point of ``b``, so the
+    ``A * B`` pairs cost ``A + B`` tree builds and as many batched queries (for the relabeling pool,
+    thousands of stored states against 64 goals, that was the slow part).
     """
-    a = torch.as_tensor(particles_a, dtype=torch.float64)
-    b = torch.as_tensor(particles_b, dtype=torch.float64)
+    a = np.asarray(torch.as_tensor(particles_a, dtype=torch.float64))
+    b = np.asarray(torch.as_tensor(particles_b, dtype=torch.float64))
     if a.ndim != 3 or b.ndim != 3 or a.shape[-1] != 3 or b.shape[-1] != 3:
-        raise ValueError(f"pairwise_chamfer: expected two (n, P, 3) stacks, got {tuple(a.shape)} and {tuple(b.shape)}")
-    out = np.empty((a.shape[0], b.shape[0]))
-    rows = max(1, chunk_elements // max(1, a.shape[1] * b.shape[1]))
-    for j in range(b.shape[0]):
-        for start in range(0, a.shape[0], rows):
-            block = a[start:start + rows]
-            d = torch.cdist(block, b[j].expand(block.shape[0], -1, -1), compute_mode="donot_use_mm_for_euclid_dist")
-            out[start:start + rows, j] = (d.amin(-1).mean(-1) + d.amin(-2).mean(-1)).numpy()
+        raise ValueError(f"pairwise_chamfer: expected two (n, P, 3) stacks, got {a.shape} and {b.shape}")
+    (A, P, _), (B, Q, _) = a.shape, b.shape
+    out = np.zeros((A, B))
+    flat_a, flat_b = a.reshape(-1, 3), b.reshape(-1, 3)
+    for j in range(B):  # a -> b[j], every a at once
+        out[:, j] += cKDTree(b[j]).query(flat_a, k=1)[0].reshape(A, P).mean(1)
+    for i in range(A):  # b -> a[i], every b at once
+        out[i, :] += cKDTree(a[i]).query(flat_b, k=1)[0].reshape(B, Q).mean(1)
     return out
 
 

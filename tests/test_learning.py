@@ -1,7 +1,8 @@
-"""The chain learns: on SyntheticPoke the recipe's defaults beat doing nothing (slow: about 10 minutes).
+"""The chain learns: on SyntheticPoke the recipe's defaults beat doing nothing (slow: about 7 minutes).
 
-Measured in two runs of these defaults (README, "Does it learn?"): removed +0.28 [+0.15, +0.43] and +0.23
-[+0.08, +0.36] of the No-op cost; the interval's lower end is what this asserts above zero.
+Measured with these defaults (README, "Does it learn?"): removed +0.21 [+0.03, +0.40] of the No-op cost
+(the previous defaults: +0.28 [+0.15, +0.43] and +0.23 [+0.08, +0.36]); the interval's lower end is what
+this asserts above zero.
 """
 import json
 

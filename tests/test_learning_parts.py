@@ -12,6 +12,7 @@ from deformnet_rl.diagnostics import (
     dynamics_diagnostics,
     encoder_diagnostics,
     nerf_diagnostics,
+    pairwise_chamfer,
     reward_diagnostics,
 )
 from deformnet_rl.metrics import chamfer_distance
@@ -309,3 +310,16 @@ def test_refresh_embeddings_writes_the_encoders_embeddings_and_keeps_everything_
     for key in ("point_cloud", "goal_point_cloud", "action", ("next", "point_cloud")):
         assert torch.equal(stored[key], data[key])
     assert len(buffer) == n
+
+
+def test_pairwise_chamfer_equals_chamfer_distance_for_every_pair_and_rejects_bad_shapes():
+    gen = torch.Generator().manual_seed(0)
+    a, b = torch.rand(5, 40, 3, generator=gen), torch.rand(3, 25, 3, generator=gen)
+    matrix = pairwise_chamfer(a, b)
+    assert matrix.shape == (5, 3)
+    for i in range(5):
+        for j in range(3):
+            assert matrix[i, j] == pytest.approx(float(chamfer_distance(a[i].double(), b[j].double())), abs=1e-12)
+    assert pairwise_chamfer(a, a).diagonal() == pytest.approx(0.0, abs=1e-15)
+    with pytest.raises(ValueError, match="pairwise_chamfer: expected two"):
+        pairwise_chamfer(a[0], b)
