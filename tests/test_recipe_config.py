@@ -73,3 +73,11 @@ def test_a_checkpoint_written_before_a_key_rename_still_loads_and_validates():
     loaded = checkpoint_config({"config": cfg})
     validate_config(loaded)
     assert loaded.train_block == 7 and "refresh_every" not in loaded.dynamics
+
+
+def test_training_order_defaults_and_bad_value():
+    assert _compose([]).train_order == "interleaved"
+    assert _compose(["preset=paper"]).train_order == "interleaved"  # Sec. IV-D
+    assert _compose(["task=synthetic_poke"]).train_order == "sequential"
+    with pytest.raises(ValueError, match="train_order: expected one of"):
+        validate_config(_compose(["train_order=random"]))

@@ -12,7 +12,12 @@ device: cpu              # torch device for the models; the simulator's is env.s
 output_dir: results/${run_name}
 resume: false            # continue from output_dir/checkpoint.pt (after a crash or kill)
 checkpoint_every: 60     # seconds of collection or training between checkpoints (0: after every trajectory / block)
-train_block: 50          # updates between checkpoint checks; each round trains the representation, then the dynamics
+train_block: 50          # updates per block; checkpoints are considered between blocks
+# interleaved: a block of representation and one of dynamics in turn, the buffer re-encoded after each
+# representation block (Sec. IV-D: the dynamics gets the representation's latest weights every 50 epochs;
+# measured better on the Pinch quickstart, README) | sequential: the representation first, then the
+# dynamics on embeddings re-encoded once (Sec. III-C's "then we freeze"; SyntheticPoke, for time)
+train_order: interleaved
 planner: icem            # icem | cem | mppi | random | sim_oracle (iCEM on the true simulator, synthetic_poke)
 
 task:

@@ -248,9 +248,10 @@ def main(cfg: DictConfig) -> dict:
                     f"collect (round {round_}, {cfg.planner})", checkpoint, cfg.checkpoint_every)
             mark("collect_mpc", t0)
 
-        # -- stage 2 then 3 (paper Sec. III-C): the representation first, then the dynamics on the frozen
-        # encoder's embeddings, refreshed once the representation is done; `train_block` updates between
-        # checkpoint checks
+        # -- stage 2 + 3, in blocks of `train_block` updates (checkpoint checks between blocks).
+        # train_order=sequential (paper Sec. III-C): the representation first, then the dynamics on the
+        # frozen encoder's embeddings, re-encoded once. interleaved (Sec. IV-D): a block of each in turn,
+        # the buffer re-encoded after every representation block.
         rep_target = (round_ + 1) * cfg.representation.updates
         dyn_target = (round_ + 1) * cfg.dynamics.updates
         block = cfg.train_block
@@ -275,10 +276,12 @@ def main(cfg: DictConfig) -> dict:
                     bar.set_postfix(psnr=f"{float(losses['psnr']):.1f}")
             mark("representation", t0)
             t0 = time.perf_counter()
-            # no dynamics while the encoder still trains: its embeddings would be stale at the next refresh
-            n_dyn = 0 if progress["rep_updates"] < rep_target else min(block, dyn_target - progress["dyn_updates"])
+            encoder_training = progress["rep_updates"] < rep_target
+            n_dyn = min(block, dyn_target - progress["dyn_updates"])
+            if cfg.train_order == "sequential" and encoder_training:
+                n_dyn = 0  # its embeddings would be stale at the next refresh
             if n_dyn > 0 and refreshed_for != (progress["rep_updates"], len(sequences)):
-                # only when the encoder or the buffer changed: once per round
+                # only when the encoder or the buffer changed
                 refresh_embeddings(sequences, encoder)
                 if relabeler.fraction > 0:
                     update_goal_pool(relabeler, sequences.storage, cfg.dynamics.relabel_goals, cfg.seed, pool_cache)

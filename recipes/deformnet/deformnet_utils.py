@@ -123,6 +123,7 @@ def validate_config(cfg: DictConfig) -> None:
         "planning.imagine_mode": ("sample", "mode"),
         "planning.bound_handling": ("clip", "project"),
         "dynamics.embedding_latents": ("deformation", "both"),
+        "train_order": ("interleaved", "sequential"),
     }
     for key, allowed in choices.items():
         value = OmegaConf.select(cfg, key)

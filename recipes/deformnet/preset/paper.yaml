@@ -1,7 +1,8 @@
 # @package _global_
 # The paper's sizes (Sec. IV "Training Details"): 8 views of 256x256 RGB-D for the point clouds and
 # 128x128 RGB for the NeRF, 100 random trajectories, iCEM with 50 iterations, new data every 1000 epochs,
-# embeddings refreshed every 50 epochs. Meant for a GPU (device=cuda env.sim_device=cuda).
+# the dynamics model given the representation's latest weights every 50 epochs (Sec. IV-D; train_order:
+# interleaved, train_block: 50). Meant for a GPU (device=cuda env.sim_device=cuda).
 preset:
   name: paper
 env:

@@ -14,6 +14,7 @@ task:
   env_id: DeformNet/SyntheticPoke-v0
   metrics: [chamfer_distance, earth_movers_distance, soft_iou]
   table_scale: {chamfer_distance: 100.0, earth_movers_distance: 100.0}
+train_order: sequential   # one re-encoding of the 4,500 frames instead of six (43 s each)
 env:
   num_views: 2
   resolution: 32
