@@ -207,18 +207,15 @@ class PointNetEncoder(nn.Module):
         """``embedding`` alone, equal to ``forward(point_cloud)[0]``: with ``embedding_latents="deformation"``
         and the separate appearance trunk (the defaults) the appearance trunk and head, half of the work,
         are skipped. For re-encoding replay buffers and planning, where ``e_a`` is not needed."""
+        return (self._raw(point_cloud) - self.embedding_loc) / self.embedding_scale
+
+    def _raw(self, point_cloud: torch.Tensor) -> torch.Tensor:
+        """The embedding before standardisation; ``e_d`` alone (without the appearance trunk) when it is."""
         if self.config.embedding_latents != "deformation" or self.appearance_trunk is None:
-            return self(point_cloud)[0]
+            return self._raw_embedding(*self(point_cloud)[1:])
         pc = validate_point_cloud(point_cloud)
         xyz = (pc[..., :3] - self.position_center.to(pc.dtype)) / self.config.position_scale
-        e_d = self.deformation_head(self._pool(self.trunk(xyz)))
-        return (e_d - self.embedding_loc) / self.embedding_scale
-
-    def _raw_deformation_or_embedding(self, point_cloud: torch.Tensor) -> torch.Tensor:
-        if self.config.embedding_latents == "deformation" and self.appearance_trunk is not None:
-            # the raw embedding is e_d: undo the standardisation of the fast path
-            return self.embed(point_cloud) * self.embedding_scale + self.embedding_loc
-        return self._raw_embedding(*self(point_cloud)[1:])
+        return self.deformation_head(self._pool(self.trunk(xyz)))
 
     @torch.no_grad()
     def fit_embedding_normalization(self, point_clouds: torch.Tensor, chunk: int = 64) -> None:
@@ -233,7 +230,7 @@ class PointNetEncoder(nn.Module):
             raise ValueError(f"fit_embedding_normalization: expected (B >= 2, N, 6) clouds, got {tuple(point_clouds.shape)}")
         was = self.training
         self.eval()
-        raw = torch.cat([self._raw_deformation_or_embedding(point_clouds[i:i + chunk])
+        raw = torch.cat([self._raw(point_clouds[i:i + chunk])
                          for i in range(0, len(point_clouds), chunk)])
         self.train(was)
         loc = raw.mean(0)

@@ -89,20 +89,35 @@ def update_goal_pool(relabeler: GoalRelabeler, storage, pool: int, seed: int, co
     relabeler.set_pool(storage[costs_done["pool"]]["next", "embedding"], costs_done["costs"])
 
 
-def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: int, progress: dict, desc: str,
-            checkpoint, checkpoint_every: float) -> None:
-    """Collect ``episodes`` trajectories with a TorchRL ``Collector`` into ``buffer`` (one per batch).
+class Periodic:
+    """``fn`` throttled: calling runs it when ``seconds`` have passed since it last ran; ``force()`` runs it now.
 
-    ``checkpoint()`` runs every ``checkpoint_every`` seconds and once at the end: a checkpoint is a full
-    model + optimizer dump (tens of MB), which after every trajectory cost more than the trajectory.
+    For checkpoints, a full model + optimizer dump (tens of MB): after every collected trajectory it cost
+    more than the trajectory.
     """
+
+    def __init__(self, fn, seconds: float):
+        self.fn, self.seconds, self.last = fn, seconds, time.perf_counter()
+
+    def __call__(self) -> None:
+        if time.perf_counter() - self.last >= self.seconds:
+            self.force()
+
+    def force(self) -> None:
+        self.fn()
+        self.last = time.perf_counter()
+
+
+def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: int, progress: dict, desc: str,
+            checkpoint: Periodic) -> None:
+    """Collect ``episodes`` trajectories with a TorchRL ``Collector`` into ``buffer`` (one per batch),
+    checkpointing as often as ``checkpoint`` allows and once at the end."""
     done_before = progress["collected"]
     remaining = episodes - done_before
     if remaining <= 0:
         return
     collector = Collector(env, policy, frames_per_batch=max_steps, total_frames=remaining * max_steps,
                           split_trajs=False, reset_at_each_iter=True)
-    last_checkpoint = time.perf_counter()
     with tqdm(total=episodes, initial=done_before, desc=desc, unit="traj") as bar:
         for batch in collector:
             batch = batch.exclude(*UNSTORED_KEYS)
@@ -113,11 +128,9 @@ def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: i
             buffer.extend(with_embedding_slots(batch.cpu(), embedding_dim, first_index=len(buffer)))
             progress["collected"] += 1
             bar.update(1)
-            if time.perf_counter() - last_checkpoint >= checkpoint_every:
-                checkpoint()
-                last_checkpoint = time.perf_counter()
+            checkpoint()
     collector.shutdown()
-    checkpoint()
+    checkpoint.force()
 
 
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
@@ -175,6 +188,8 @@ def main(cfg: DictConfig) -> dict:
             ckpt_path,
         )
 
+    periodic_checkpoint = Periodic(checkpoint, cfg.checkpoint_every)
+
     if cfg.resume:
         for leftover in remove_stale_temporaries(ckpt_path):
             print(f"resume: removed {leftover.name}, left by a checkpoint write that was killed")
@@ -209,7 +224,7 @@ def main(cfg: DictConfig) -> dict:
     t0 = time.perf_counter()
     if progress["round"] == 0:
         collect(env, None, cfg.collect.random_trajectories, max_steps, sequences, emb_dim, progress,
-                "collect (random)", checkpoint, cfg.checkpoint_every)
+                "collect (random)", periodic_checkpoint)
     mark("collect_random", t0)
 
     # -- held-out data for the diagnostics: random trajectories never stored, and the goals of both splits
@@ -245,7 +260,7 @@ def main(cfg: DictConfig) -> dict:
             policy = make_policy(cfg, encoder.eval(), world_model.eval(), env)
             mpc_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if policy is not None else env
             collect(mpc_env, policy, target_collected, max_steps, sequences, emb_dim, progress,
-                    f"collect (round {round_}, {cfg.planner})", checkpoint, cfg.checkpoint_every)
+                    f"collect (round {round_}, {cfg.planner})", periodic_checkpoint)
             mark("collect_mpc", t0)
 
         # -- stage 2 + 3, in blocks of `train_block` updates (checkpoint checks between blocks).
@@ -259,7 +274,6 @@ def main(cfg: DictConfig) -> dict:
         bar = tqdm(total=rep_target + dyn_target, initial=progress["rep_updates"] + progress["dyn_updates"],
                    desc=f"train (round {round_})", unit="update")
         refreshed_for = None  # (encoder updates, buffer length) the stored embeddings were computed at
-        last_checkpoint = time.perf_counter()
         while progress["rep_updates"] < rep_target or progress["dyn_updates"] < dyn_target:
             t0 = time.perf_counter()
             n_rep = min(block, rep_target - progress["rep_updates"])
@@ -304,10 +318,9 @@ def main(cfg: DictConfig) -> dict:
                     bar.set_postfix(kl=f"{float(losses['kl']):.2f}", reward_mae=f"{float(losses['reward_mae']):.3f}")
             mark("dynamics", t0)
             more = progress["rep_updates"] < rep_target or progress["dyn_updates"] < dyn_target
-            if more and time.perf_counter() - last_checkpoint >= cfg.checkpoint_every:
-                checkpoint()
-                last_checkpoint = time.perf_counter()
-        checkpoint()  # the end of the round's training, once
+            if more:
+                periodic_checkpoint()
+        periodic_checkpoint.force()  # the end of the round's training, once
         bar.close()
         save_model_figures(out / f"model_round{round_}.png", encoder, renderer, world_model, sequences.storage,
                            max_steps, logger=logger, step=progress["rep_updates"])
@@ -323,7 +336,7 @@ def main(cfg: DictConfig) -> dict:
             mark("diagnostics", t0)
             encoder.train(), renderer.train(), world_model.train()
         progress["round"] = round_ + 1
-        checkpoint()
+        periodic_checkpoint.force()
 
     # -- stage 4: closed-loop evaluation on the held-out goals ------------------------------------------
     t0 = time.perf_counter()

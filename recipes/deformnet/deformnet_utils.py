@@ -349,20 +349,19 @@ def refresh_embeddings(buffer: TensorDictReplayBuffer, encoder: PointNetEncoder,
     clouds = ("point_cloud", "goal_point_cloud", ("next", "point_cloud"))
     if n >= 2:
         encoder.fit_embedding_normalization(storage[torch.arange(n)]["point_cloud"])
-    with torch.no_grad():
-        for start in range(0, n, chunk):
-            idx = torch.arange(start, min(n, start + chunk))
-            td = storage[idx]
-            update = TensorDict(
-                {
-                    "embedding": encoder.embed(td["point_cloud"]),
-                    "goal_embedding": encoder.embed(td["goal_point_cloud"]),
-                    ("next", "embedding"): encoder.embed(td["next", "point_cloud"]),
-                },
-                batch_size=[len(idx)],
-            )
-            td.update(update)
-            storage.set(idx, td.exclude(*clouds), set_cursor=False)  # in place; the clouds are unchanged
+    for start in range(0, n, chunk):
+        idx = torch.arange(start, min(n, start + chunk))
+        td = storage[idx]
+        update = TensorDict(
+            {
+                "embedding": encoder.embed(td["point_cloud"]),
+                "goal_embedding": encoder.embed(td["goal_point_cloud"]),
+                ("next", "embedding"): encoder.embed(td["next", "point_cloud"]),
+            },
+            batch_size=[len(idx)],
+        )
+        td.update(update)
+        storage.set(idx, td.exclude(*clouds), set_cursor=False)  # in place; the clouds are unchanged
     encoder.train(was_training)
 
 
