@@ -26,6 +26,7 @@ from scipy.stats import spearmanr
 from tensordict import TensorDict
 
 from deformnet_rl import cameras
+from deformnet_rl.latent_dynamics import LatentDynamicsEnsemble
 from deformnet_rl.modules.rendering import NeRFRenderer, rays_through_pixels, render_rays
 from deformnet_rl.objectives.nerf_loss import object_mask, validate_views
 
@@ -158,10 +159,12 @@ def encoder_diagnostics(encoder, point_cloud, particles, *, latent: str = "defor
 
 @torch.no_grad()
 def dynamics_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.Tensor) -> dict[str, float]:
-    """k-step open-loop embedding error of the RSSM against copying the last embedding, k = 1..T.
+    """k-step open-loop embedding error of the dynamics model against copying the last embedding, k = 1..T.
 
-    From the posterior of the first embedding of each held-out trajectory the prior is rolled out under the
-    recorded actions and its predicted embeddings are compared with the observed ones.
+    From the first embedding of each held-out trajectory the model (``world_model.open_loop``: the RSSM's
+    prior from the first posterior, or a :class:`~deformnet_rl.latent_dynamics.LatentDynamicsEnsemble`) is
+    rolled out under the recorded actions and its predicted embeddings are compared with the observed ones.
+    The keys keep the ``rssm_`` prefix for either model.
 
     Args:
         embeddings: ``(B, T + 1, E)`` observed embeddings ``e_0 .. e_T``; actions: ``(B, T, A)``.
@@ -177,10 +180,8 @@ def dynamics_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.T
                          f"{tuple(embeddings.shape)} and {tuple(actions.shape)}")
     was = world_model.training
     world_model.eval()
-    _, state, belief = world_model.initial_posterior(embeddings[:, 0])
-    latent = TensorDict({"state": state, "belief": belief,
-                         "goal_embedding": embeddings.new_zeros(B, world_model.goal_embedding_dim)}, [B])
-    predicted = world_model.imagine(latent, actions.float())["next", "embedding_prediction"]
+    with torch.no_grad():
+        predicted = world_model.open_loop(embeddings[:, 0], actions.float())
     world_model.train(was)
     out, ratios = {}, []
     for k in range(1, T1):
@@ -217,14 +218,19 @@ def reward_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.Ten
     _need(B * (T1 - 1), "reward_diagnostics", 2)
     was = world_model.training
     world_model.eval()
-    data = TensorDict({"embedding": embeddings[:, :-1], "action": actions.float(),
-                       "next": {"embedding": embeddings[:, 1:]}}, [B, T1 - 1])
-    post = world_model.observe(data)
-    belief, state = post["next", "belief"], post["next", "state"]  # (B, T, *)
     predicted = np.empty((B, T1 - 1, G))
-    for g in range(G):
-        goal = goal_embeddings[g].expand(B, T1 - 1, -1)
-        predicted[..., g] = world_model.reward_predictor(belief, state, goal)[..., 0].numpy()
+    if isinstance(world_model, LatentDynamicsEnsemble):  # its state is the embedding: the head reads it directly
+        for g in range(G):
+            goal = goal_embeddings[g].expand(B, T1 - 1, -1)
+            predicted[..., g] = world_model.reward(embeddings[:, 1:], goal)[..., 0].numpy()
+    else:
+        data = TensorDict({"embedding": embeddings[:, :-1], "action": actions.float(),
+                           "next": {"embedding": embeddings[:, 1:]}}, [B, T1 - 1])
+        post = world_model.observe(data)
+        belief, state = post["next", "belief"], post["next", "state"]  # (B, T, *)
+        for g in range(G):
+            goal = goal_embeddings[g].expand(B, T1 - 1, -1)
+            predicted[..., g] = world_model.reward_predictor(belief, state, goal)[..., 0].numpy()
     world_model.train(was)
     within = [_spearman(predicted[..., g].ravel(), -costs[..., g].ravel()) for g in range(G)]
     return {"reward_spearman": _spearman(predicted.ravel(), -costs.ravel()),

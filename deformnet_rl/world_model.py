@@ -362,6 +362,16 @@ class DeformNetWorldModel(nn.Module):
             next_td["embedding_prediction"] = self.embedding_predictor(next_td["belief"], next_td["state"])
         return TensorDict({"action": actions, "next": next_td}, [*shape, horizon])
 
+    @torch.no_grad()
+    def open_loop(self, embedding: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Predicted embeddings after each of ``actions (B, H, A)`` from the posterior of ``embedding (B, E)``:
+        ``(B, H, E)`` (the open-loop prediction the diagnostics and figures compare with what happened)."""
+        _, state, belief = self.initial_posterior(embedding)
+        latent = TensorDict({"state": state, "belief": belief,
+                             "goal_embedding": embedding.new_zeros(*embedding.shape[:-1], self.goal_embedding_dim)},
+                            embedding.shape[:-1])
+        return self.imagine(latent, actions.to(embedding.dtype))["next", "embedding_prediction"]
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Alias of :meth:`observe`, so the model composes like a TorchRL world model."""
         return self.observe(tensordict)

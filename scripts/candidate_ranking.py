@@ -55,7 +55,7 @@ def main() -> None:
     parser.add_argument("--scorers", default="truth,encoder,model",
                         help="closed-loop scorers, comma-separated, of truth, encoder, model")
     args = parser.parse_args()
-    unknown = sorted(set(args.scorers.split(",")) - {"truth", "encoder", "model"})
+    unknown = sorted(set(args.scorers.split(",")) - {"truth", "encoder", "model", "model+stop"})
     if unknown:
         parser.error(f"--scorers: unknown scorer(s) {unknown}; expected a comma-separated subset of truth, encoder, model")
     state = load_checkpoint(args.checkpoint)
@@ -170,6 +170,9 @@ def greedy_closed_loop(cfg, env, raw, fusion, encoder, world_model, grid: torch.
                             s1, b1 = world_model.transition(s.expand(n, -1), b.expand(n, -1), grid)
                             score = -(world_model.embedding_predictor(b1, s1) - eg).norm(dim=-1)
                     k = int(torch.argmax(score))
+                    if scorer == "model+stop" and float(score[k]) <= -float((e - eg).norm()):
+                        chosen.append("stop")
+                        break
                     chosen.append([round(float(x), 2) for x in grid[k]])
                     p = nxt[k]
                     with torch.no_grad():  # the posterior on the real outcome, as the MPC policy filters

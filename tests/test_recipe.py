@@ -47,6 +47,29 @@ def _cfg(tmp_path, extra=()):
         return compose(config_name="config", overrides=[*TINY, f"output_dir={tmp_path}", *extra])
 
 
+def test_recipe_with_the_deterministic_ensemble_dynamics_runs_every_stage(tmp_path):
+    """dynamics.model=ensemble (NeRF-dy's MLP, K of them): training, the MPC round, diagnostics, evaluation
+    and evaluate-from-checkpoint all go through the same recipe."""
+    extra = ["dynamics.model=ensemble", "dynamics.ensemble.members=2", "dynamics.ensemble.hidden_dim=16",
+             "dynamics.ensemble.depth=1", "dynamics.action_frequencies=2"]
+    results = deformnet.main(_cfg(tmp_path, extra))
+    label = "NeRF-dy (ensemble of 2)"
+    assert list(results) == [label, "No-op", "Random", "Oracle (iCEM on the true simulator)"]
+    assert results[label]["summary"]["chamfer_distance"]["n"] == 2
+    payload = json.loads((tmp_path / "metrics.json").read_text())
+    for r in payload["diagnostics"]:
+        for key in ("rssm/rssm_error_k1", "rssm/copy_error_k1", "reward/spearman_train", "planner/cost_test"):
+            assert key in r and r[key] == r[key], key
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert state["progress"]["collected"] == 4 and state["progress"]["dyn_updates"] == 12
+    assert any(k.startswith("net.") for k in state["world_model"])  # the ensemble's weights, not an RSSM's
+    from deformnet_recipes.deformnet.evaluation import evaluate_checkpoint
+
+    again = evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episodes=1",
+                                                                 "evaluation.compare_oracle=false"])
+    assert list(again) == [label, "No-op", "Random"]
+
+
 def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     results = deformnet.main(_cfg(tmp_path))
     # the method, its baseline, the others (the oracle: synthetic_poke has a cheap true model)
@@ -94,7 +117,7 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     from deformnet_recipes.deformnet.evaluation import evaluate_checkpoint
 
     again = evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episodes=1"])
-    assert again["DeformNet (icem)"]["summary"]["chamfer_distance"]["n"] == 1
+    assert again["DeformNet"]["summary"]["chamfer_distance"]["n"] == 1
     assert (tmp_path / "evaluate" / "metrics.md").exists()
     with pytest.raises(ValueError, match="unknown config key 'evaluation.episods'"):
         evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episods=1"])

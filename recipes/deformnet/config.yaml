@@ -66,6 +66,12 @@ representation:
   log_every: 50
 
 dynamics:
+  model: rssm                # rssm: DeformNet's categorical RSSM | ensemble: NeRF-dy's deterministic MLP, K of them
+  ensemble:                  # dynamics.model=ensemble (deformnet_rl.latent_dynamics); planning keys apply as for rssm
+    members: 5               # 1: NeRF-dy's single MLP
+    hidden_dim: 512
+    depth: 3
+    lr: 1.0e-3
   embedding_latents: deformation  # what the RSSM models: deformation (e_d) | both ([e_d | e_a], the paper)
   belief_dim: 200
   hidden_dim: 200

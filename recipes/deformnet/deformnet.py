@@ -29,6 +29,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_replay_buffer,
     make_representation,
     make_world_model,
+    method_label,
     refresh_embeddings,
     validate_config,
     with_embedding_slots,
@@ -157,7 +158,8 @@ def main(cfg: DictConfig) -> dict:
     world_model = make_world_model(cfg, encoder, env)
     nerf_loss, dynamics_loss = make_losses(cfg, encoder, renderer, world_model)
     rep_optim = torch.optim.Adam(nerf_loss.parameters(), lr=cfg.representation.lr)
-    dyn_optim = torch.optim.Adam(world_model.parameters(), lr=cfg.dynamics.lr)
+    dyn_optim = torch.optim.Adam(world_model.parameters(), lr=cfg.dynamics.ensemble.lr if cfg.dynamics.model == "ensemble"
+                                 else cfg.dynamics.lr)
     sequences, frames = make_replay_buffer(cfg, out)
     logger = make_logger(cfg, out)
     progress = {"round": 0, "collected": 0, "next_traj_id": 0, "rep_updates": 0, "dyn_updates": 0}
@@ -258,7 +260,8 @@ def main(cfg: DictConfig) -> dict:
         if round_ > 0 and progress["collected"] < target_collected:
             t0 = time.perf_counter()
             policy = make_policy(cfg, encoder.eval(), world_model.eval(), env)
-            mpc_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if policy is not None else env
+            stateful = hasattr(policy, "make_tensordict_primer")  # the RSSM's latent rides in the env
+            mpc_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if stateful else env
             collect(mpc_env, policy, target_collected, max_steps, sequences, emb_dim, progress,
                     f"collect (round {round_}, {cfg.planner})", periodic_checkpoint)
             mark("collect_mpc", t0)
@@ -315,7 +318,8 @@ def main(cfg: DictConfig) -> dict:
                 if progress["dyn_updates"] % cfg.dynamics.log_every == 0:
                     log_scalars(logger, {f"dynamics/{k}": float(v.detach()) for k, v in losses.items()},
                                 progress["dyn_updates"])
-                    bar.set_postfix(kl=f"{float(losses['kl']):.2f}", reward_mae=f"{float(losses['reward_mae']):.3f}")
+                    bar.set_postfix(embedding_mse=f"{float(losses['embedding_mse']):.2f}",
+                                    reward_mae=f"{float(losses['reward_mae']):.3f}")
             mark("dynamics", t0)
             more = progress["rep_updates"] < rep_target or progress["dyn_updates"] < dyn_target
             if more:
@@ -343,7 +347,7 @@ def main(cfg: DictConfig) -> dict:
     if test_env is None:
         test_env = make_env(cfg, goal_split=cfg.evaluation.goal_split, seed=cfg.seed + 1000)
     encoder.eval(), renderer.eval(), world_model.eval()
-    label = "DeformNet" if cfg.planner == "icem" else f"DeformNet ({cfg.planner})"
+    label = method_label(cfg)
     results, table = compare_methods(cfg, test_env, encoder, world_model, label, strips_dir=out, logger=logger)
     mark("evaluate", t0, accumulate=False)
     write_results(out, results, table, {"seconds": timings, "peak_rss_mb": peak_rss_mb},

@@ -19,6 +19,12 @@ from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv
 from torchrl.envs.gym_like import BaseInfoDictReader
 from torchrl.modules import CEMPlanner, MPPIPlanner
 
+from deformnet_rl.latent_dynamics import (
+    LatentDynamicsEnsemble,
+    LatentDynamicsEnv,
+    LatentDynamicsLoss,
+    LatentMPCPolicy,
+)
 from deformnet_rl.modules.nerf import ConditionalNeRF
 from deformnet_rl.modules.pointnet import PointNetEncoder
 from deformnet_rl.modules.rendering import NeRFRenderer
@@ -123,6 +129,7 @@ def validate_config(cfg: DictConfig) -> None:
         "planning.imagine_mode": ("sample", "mode"),
         "planning.bound_handling": ("clip", "project"),
         "dynamics.embedding_latents": ("deformation", "both"),
+        "dynamics.model": ("rssm", "ensemble"),
         "train_order": ("interleaved", "sequential"),
     }
     for key, allowed in choices.items():
@@ -132,7 +139,8 @@ def validate_config(cfg: DictConfig) -> None:
     positive = ["collect.random_trajectories", "representation.batch_size", "representation.num_rays",
                 "dynamics.batch_size", "dynamics.sequence_length", "planning.horizon", "planning.optim_steps",
                 "planning.num_candidates", "planning.top_k", "evaluation.episodes", "env.num_points",
-                "env.max_steps", "train_block"]
+                "env.max_steps", "train_block", "dynamics.ensemble.members", "dynamics.ensemble.hidden_dim",
+                "dynamics.ensemble.depth"]
     for key in positive:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, int) or value < 1:
@@ -234,9 +242,16 @@ def make_representation(cfg: DictConfig, env) -> tuple[PointNetEncoder, NeRFRend
     return encoder.to(cfg.device), renderer.to(cfg.device)
 
 
-def make_world_model(cfg: DictConfig, encoder: PointNetEncoder, env) -> DeformNetWorldModel:
+def make_world_model(cfg: DictConfig, encoder: PointNetEncoder, env) -> DeformNetWorldModel | LatentDynamicsEnsemble:
+    """The dynamics model of ``dynamics.model``: DeformNet's categorical RSSM (``rssm``) or NeRF-dy's
+    deterministic MLP, here an ensemble (``ensemble``, :mod:`deformnet_rl.latent_dynamics`)."""
     d = cfg.dynamics
     action_dim = int(env.action_spec.shape[-1])
+    if d.model == "ensemble":
+        return LatentDynamicsEnsemble(
+            embedding_dim=encoder.embedding_dim, action_dim=action_dim, members=d.ensemble.members,
+            hidden_dim=d.ensemble.hidden_dim, depth=d.ensemble.depth, action_frequencies=d.action_frequencies,
+        ).to(cfg.device)
     return DeformNetWorldModel(
         embedding_dim=encoder.embedding_dim, action_dim=action_dim, belief_dim=d.belief_dim,
         hidden_dim=d.hidden_dim, num_categoricals=d.num_categoricals, num_classes=d.num_classes,
@@ -245,12 +260,24 @@ def make_world_model(cfg: DictConfig, encoder: PointNetEncoder, env) -> DeformNe
     ).to(cfg.device)
 
 
-def make_losses(cfg: DictConfig, encoder, renderer, world_model) -> tuple[NeRFLoss, DeformNetDynamicsLoss]:
+def method_label(cfg: DictConfig) -> str:
+    """The results-table name of the configured model and planner: ``DeformNet`` (the RSSM) or ``NeRF-dy``
+    (``dynamics.model=ensemble``; with more than one member, ``NeRF-dy (ensemble of K)``), and the planner
+    in brackets unless it is iCEM."""
+    d = cfg.dynamics
+    name = "DeformNet" if d.model == "rssm" else (
+        "NeRF-dy" if d.ensemble.members == 1 else f"NeRF-dy (ensemble of {d.ensemble.members})")
+    return name if cfg.planner == "icem" else f"{name} ({cfg.planner})"
+
+
+def make_losses(cfg: DictConfig, encoder, renderer, world_model) -> tuple[NeRFLoss, DeformNetDynamicsLoss | LatentDynamicsLoss]:
     r = cfg.representation
     nerf_loss = NeRFLoss(encoder, renderer, num_rays=r.num_rays,
                          workspace_bounds=[list(map(float, b)) for b in cfg.env.bounds] if r.mask_background else None,
                          object_ray_fraction=r.object_ray_fraction if r.mask_background else 0.0,
                          depth_weight=r.depth_weight if r.mask_background else 0.0)
+    if isinstance(world_model, LatentDynamicsEnsemble):
+        return nerf_loss, LatentDynamicsLoss(world_model, lambda_embedding=cfg.dynamics.lambda_embedding)
     dynamics_loss = DeformNetDynamicsLoss(world_model, kl_alpha=cfg.dynamics.kl_alpha,
                                           free_nats=cfg.dynamics.free_nats, lambda_prior=cfg.dynamics.lambda_prior,
                                           lambda_embedding=cfg.dynamics.lambda_embedding,
@@ -259,10 +286,13 @@ def make_losses(cfg: DictConfig, encoder, renderer, world_model) -> tuple[NeRFLo
 
 
 # ------------------------------------------------------------------------------------------- planning
-def make_planner(cfg: DictConfig, world_model: DeformNetWorldModel, action_spec):
+def make_planner(cfg: DictConfig, world_model: DeformNetWorldModel | LatentDynamicsEnsemble, action_spec):
     """The configured planner over the latent env of ``world_model``; ``None`` for ``planner=random``."""
     p = cfg.planning
-    latent_env = DeformNetLatentEnv(world_model, action_spec.clone(), device=cfg.device, objective=p.objective)
+    if isinstance(world_model, LatentDynamicsEnsemble):
+        latent_env = LatentDynamicsEnv(world_model, action_spec.clone(), device=cfg.device, objective=p.objective)
+    else:
+        latent_env = DeformNetLatentEnv(world_model, action_spec.clone(), device=cfg.device, objective=p.objective)
     if cfg.planner == "icem":
         return ICEMPlanner(latent_env, p.horizon, p.optim_steps, p.num_candidates, p.top_k,
                            grad_steps=p.gradient_steps, return_threshold=p.return_threshold,
@@ -308,6 +338,8 @@ def make_policy(cfg: DictConfig, encoder, world_model, env):
     if planner is None:
         return None
     encoder_module = encoder.as_tensordict_module()
+    if isinstance(world_model, LatentDynamicsEnsemble):
+        return LatentMPCPolicy(encoder_module, planner)
     return DeformNetMPCPolicy(encoder_module, world_model, planner)
 
 

@@ -5,11 +5,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from tqdm.auto import tqdm
 
-from deformnet_recipes.deformnet.deformnet_utils import ENV_METRICS, make_oracle_policy, make_policy
+from deformnet_recipes.deformnet.deformnet_utils import (
+    ENV_METRICS,
+    make_oracle_policy,
+    make_policy,
+    method_label,
+)
 from deformnet_rl.scoring import cost_of, cost_reduction, results_table, summarise
 
 __all__ = ["check_same_start_states", "compare_methods", "evaluate_checkpoint", "evaluate_policy", "noop_episodes",
@@ -212,7 +216,7 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
     encoder.load_state_dict(state["encoder"])
     world_model.load_state_dict(state["world_model"])
     encoder.eval(), world_model.eval()
-    results, table = compare_methods(cfg, env, encoder, world_model, f"DeformNet ({cfg.planner})")
+    results, table = compare_methods(cfg, env, encoder, world_model, method_label(cfg))
     out = Path(checkpoint).parent / "evaluate"
     write_results(out, results, table, {})
     print(table)
@@ -248,9 +252,7 @@ def save_model_figures(path: Path, encoder, renderer, world_model, storage, max_
     was = world_model.training
     world_model.eval()
     e0 = encoder.eval()(clouds[0][None])[0]
-    _, state, belief = world_model.initial_posterior(e0)
-    latent = TensorDict({"state": state, "belief": belief, "goal_embedding": e0}, [1])
-    imagined = world_model.imagine(latent, traj["action"][None].float())["next", "embedding_prediction"][0]
+    imagined = world_model.open_loop(e0, traj["action"][None].float())[0]
     world_model.train(was)
     observed_e_a = encoder(clouds[0][None])[2][0]  # lighting is fixed within an episode
 
