@@ -1,9 +1,11 @@
 """``deformnet-rl``: the console entry point of the recipes.
 
     deformnet-rl train task=pinch preset=cpu [key=value ...]
+    deformnet-rl train method=nerf_dy task=pinch preset=cpu [key=value ...]
     deformnet-rl evaluate checkpoint=results/<run>/checkpoint.pt [evaluation.episodes=10 ...]
 
-``train`` runs :mod:`deformnet_recipes.deformnet.deformnet` with hydra overrides; ``evaluate`` rebuilds the
+``train`` runs :mod:`deformnet_recipes.deformnet.deformnet` with hydra overrides (``method=nerf_dy``: the NeRF-dy
+baseline, :mod:`deformnet_recipes.nerf_dy.nerf_dy`, DeformNet's pipeline with a deterministic MLP model); ``evaluate`` rebuilds the
 models of a checkpoint and runs the closed-loop evaluation again (the checkpoint's config, overridable;
 ``task=<name>`` only checks that the checkpoint is of that task). Unknown keys are errors in both. The
 results table has a No-op row (each episode's start state) and the fraction of its cost each method removes.
@@ -17,6 +19,7 @@ USAGE = __doc__
 # Errors that mean "the command line or a file it names is wrong": printed as one line, exit status 2.
 # Anything else is a bug and keeps its traceback.
 _USER_ERRORS = (ValueError, FileNotFoundError)
+METHODS = ("deformnet", "nerf_dy")  # method=<name> of `train`: a recipe package under deformnet_recipes
 
 
 def _fail(command: str, err: BaseException) -> int:
@@ -58,13 +61,24 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     command, rest = argv[0], argv[1:]
     if command == "train":
+        methods = [a.split("=", 1)[1] for a in rest if a.startswith("method=")]
+        rest = [a for a in rest if not a.startswith("method=")]
+        method = methods[-1] if methods else "deformnet"
+        if method not in METHODS:
+            return _fail("train", f"method={method!r}: expected one of {list(METHODS)}")
         problem = _override_problem(rest)
         if problem:
             return _fail("train", problem)
-        from deformnet_recipes.deformnet import deformnet
-
         sys.argv = [sys.argv[0], *rest]
-        deformnet.main()  # hydra's own errors and the recipe's config errors exit with one line
+        # hydra's own errors and the recipe's config errors exit with one line
+        if method == "nerf_dy":
+            from deformnet_recipes.nerf_dy import nerf_dy
+
+            nerf_dy.main()
+        else:
+            from deformnet_recipes.deformnet import deformnet
+
+            deformnet.main()
         return 0
     if command == "evaluate":
         from deformnet_recipes.deformnet.evaluation import evaluate_checkpoint

@@ -47,12 +47,21 @@ def _cfg(tmp_path, extra=()):
         return compose(config_name="config", overrides=[*TINY, f"output_dir={tmp_path}", *extra])
 
 
-def test_recipe_with_the_deterministic_ensemble_dynamics_runs_every_stage(tmp_path):
-    """dynamics.model=ensemble (NeRF-dy's MLP, K of them): training, the MPC round, diagnostics, evaluation
-    and evaluate-from-checkpoint all go through the same recipe."""
-    extra = ["dynamics.model=ensemble", "dynamics.ensemble.members=2", "dynamics.ensemble.hidden_dim=16",
-             "dynamics.ensemble.depth=1", "dynamics.action_frequencies=2"]
-    results = deformnet.main(_cfg(tmp_path, extra))
+def test_nerf_dy_recipe_runs_every_stage(tmp_path):
+    """The NeRF-dy recipe (dynamics.model=ensemble, here K=2 MLPs): training, the MPC round, diagnostics,
+    evaluation and evaluate-from-checkpoint all go through DeformNet's pipeline."""
+    from deformnet_recipes.deformnet.deformnet_utils import method_label
+    from deformnet_recipes.nerf_dy import nerf_dy
+
+    extra = ["dynamics.ensemble.members=2", "dynamics.ensemble.hidden_dim=16", "dynamics.ensemble.depth=1",
+             "dynamics.action_frequencies=2"]
+    with initialize_config_module(config_module="deformnet_recipes.nerf_dy", version_base="1.3"):
+        default = compose(config_name="nerf_dy", overrides=["task=synthetic_poke"])
+        cfg = compose(config_name="nerf_dy", overrides=[*TINY, f"output_dir={tmp_path}", *extra])
+    # the recipe's own config: DeformNet's with NeRF-dy's single MLP
+    assert default.dynamics.model == "ensemble" and method_label(default) == "NeRF-dy"
+    assert default.collect.random_trajectories == 1500  # the task file applies as in DeformNet's recipe
+    results = nerf_dy.main(cfg)
     label = "NeRF-dy (ensemble of 2)"
     assert list(results) == [label, "No-op", "Random", "Oracle (iCEM on the true simulator)"]
     assert results[label]["summary"]["chamfer_distance"]["n"] == 2

@@ -1,0 +1,1 @@
+"""The NeRF-dy baseline recipe: nerf_dy.py (hydra main), nerf_dy.yaml (DeformNet's config with the MLP model)."""
