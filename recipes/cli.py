@@ -3,12 +3,15 @@
     deformnet-rl train task=pinch preset=cpu [key=value ...]
     deformnet-rl train method=nerf_dy task=pinch preset=cpu [key=value ...]
     deformnet-rl evaluate checkpoint=results/<run>/checkpoint.pt [evaluation.episodes=10 ...]
+    deformnet-rl table tasks=[synthetic_poke] methods=[deformnet,nerf_dy] seeds=[0,1,2] preset=cpu output_dir=DIR
 
 ``train`` runs :mod:`deformnet_recipes.deformnet.deformnet` with hydra overrides (``method=nerf_dy``: the NeRF-dy
 baseline, :mod:`deformnet_recipes.nerf_dy.nerf_dy`, DeformNet's pipeline with a deterministic MLP model); ``evaluate`` rebuilds the
 models of a checkpoint and runs the closed-loop evaluation again (the checkpoint's config, overridable;
 ``task=<name>`` only checks that the checkpoint is of that task). Unknown keys are errors in both. The
 results table has a No-op row (each episode's start state) and the fraction of its cost each method removes.
+``table`` runs every (task, method, seed) cell as its own run folder (finished cells are not run again) and
+writes the paper's Table I layout (:mod:`deformnet_recipes.table`).
 """
 from __future__ import annotations
 
@@ -95,7 +98,16 @@ def main(argv: list[str] | None = None) -> int:
         except (CheckpointError, *_USER_ERRORS) as err:
             return _fail("evaluate", err)
         return 0
-    print(f"unknown command {command!r}; expected 'train' or 'evaluate'\n" + USAGE, file=sys.stderr)
+    if command == "table":
+        from deformnet_recipes.table import main as table_main
+        from deformnet_recipes.table import parse_arguments
+
+        try:
+            parse_arguments(rest)  # every argument checked before any cell runs
+        except ValueError as err:
+            return _fail("table", err)
+        return table_main(rest)
+    print(f"unknown command {command!r}; expected 'train', 'evaluate' or 'table'\n" + USAGE, file=sys.stderr)
     return 2
 
 

@@ -1,0 +1,67 @@
+"""``deformnet-rl table``: argument checks before any run, cells as run folders, resume, the Table I files."""
+import csv
+
+import pytest
+
+from deformnet_recipes.cli import main as cli_main
+from deformnet_recipes.table import parse_arguments, run_table, write_table
+
+from test_recipe import TINY
+
+CELL = [o for o in TINY if not o.startswith("task=")] + [
+    "collect.rounds=0", "diagnostics.enabled=false", "evaluation.compare_oracle=false", "evaluation.video=false",
+    "logger.backend=none", "dynamics.ensemble.members=2", "dynamics.ensemble.hidden_dim=16",
+    "dynamics.ensemble.depth=1"]
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["methods=[deformnet]", "seeds=[0]"], r"tasks=\[...\] is required"),
+    (["tasks=[synthetic_poke]", "methods=[deformnet]", "seeds=[]"], "seeds: expected a non-empty list"),
+    (["tasks=[synthetic_poke]", "methods=[deformnet]", "seeds=[0, x]"], "seeds: expected integers"),
+    (["tasks=[synthetic_poke]", "methods=[deformnet]", "seeds=[0,0]"], "seeds: repeated"),
+    (["tasks=[pinhc]", "methods=[deformnet]", "seeds=[0]"], r"tasks: unknown \['pinhc'\]; expected some of .*'pinch'"),
+    (["tasks=[pinch]", "methods=[dreamer]", "seeds=[0]"], r"unknown 'dreamer'; available: \['deformnet', 'nerf_dy'\]"),
+    (["tasks=[pinch]", "methods=[ppo]", "seeds=[0]"], "'ppo' is one of the paper's baselines not implemented"),
+    (["tasks=[pinch]", "methods=[deformnet]", "seeds=[0]", "preset=fast"], "preset: unknown 'fast'"),
+    (["tasks=[pinch]", "methods=[deformnet]", "seed=0"], r"the table takes lists, seeds=\[...\]"),
+])
+def test_bad_arguments_stop_before_any_run_with_the_valid_choices(argv, match, tmp_path, capsys):
+    with pytest.raises(ValueError, match=match):
+        parse_arguments([*argv, f"output_dir={tmp_path}"])
+    assert cli_main(["table", *argv, f"output_dir={tmp_path}"]) == 2
+    assert "deformnet-rl table:" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # nothing ran
+
+
+def test_table_runs_every_cell_once_and_writes_table_one(tmp_path):
+    args = parse_arguments(["tasks=[synthetic_poke]", "methods=[deformnet,nerf_dy]", "seeds=[0,1]",
+                            f"output_dir={tmp_path}", *CELL])
+    result = run_table(args)
+    assert result["failed"] == []
+    for method in ("deformnet", "nerf_dy"):
+        for seed in (0, 1):
+            assert (tmp_path / "synthetic_poke" / method / f"seed{seed}" / "metrics.json").exists()
+    with open(tmp_path / "table.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert set(rows[0]) == {"task", "method", "metric", "mean", "std", "n"}
+    methods = {r["method"] for r in rows}
+    assert methods == {"DeformNet", "No-op", "Random", "NeRF-dy (ensemble of 2)"}
+    assert {r["metric"] for r in rows} == {"chamfer_distance", "earth_movers_distance", "soft_iou"}
+    assert all(r["n"] == "2" for r in rows)  # two seeds behind every number
+    table = (tmp_path / "table.md").read_text()
+    assert "| method | synthetic_poke CD | synthetic_poke EMD | synthetic_poke SIoU |" in table
+    assert "| No-op |" in table and "2 seed(s) [0, 1]" in table and "failed" not in table
+    assert (tmp_path / "table.png").stat().st_size > 5_000
+    # a second call (a killed table started again) runs no finished cell
+    mtime = (tmp_path / "synthetic_poke" / "deformnet" / "seed0" / "metrics.json").stat().st_mtime
+    again = run_table(args)
+    assert again["stats"] == result["stats"]
+    assert (tmp_path / "synthetic_poke" / "deformnet" / "seed0" / "metrics.json").stat().st_mtime == mtime
+
+
+def test_a_failed_cell_is_reported_with_its_log_not_dropped(tmp_path):
+    log = tmp_path / "synthetic_poke" / "deformnet" / "seed0" / "log.txt"
+    cells = {("synthetic_poke", "deformnet", 0): {"status": "failed", "dir": log.parent, "log": log, "ran": True}}
+    result = write_table(tmp_path, ["synthetic_poke"], ["deformnet"], [0], cells)
+    assert result["failed"] == [("synthetic_poke", "deformnet", 0, log)]
+    assert f"**failed**: synthetic_poke / deformnet / seed 0: see {log}" in (tmp_path / "table.md").read_text()
