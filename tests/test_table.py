@@ -2,11 +2,10 @@
 import csv
 
 import pytest
+from test_recipe import TINY
 
 from deformnet_recipes.cli import main as cli_main
 from deformnet_recipes.table import parse_arguments, run_table, write_table
-
-from test_recipe import TINY
 
 CELL = [o for o in TINY if not o.startswith("task=")] + [
     "collect.rounds=0", "diagnostics.enabled=false", "evaluation.compare_oracle=false", "evaluation.video=false",
