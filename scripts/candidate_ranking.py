@@ -23,7 +23,9 @@ per goal, with three scorers of a candidate poke, and prints each one's final CD
 (its true cost: the ceiling of this planner), ``encoder`` (the distance of the *true* next state's
 embedding to the goal's: a perfect dynamics model under the learned encoder) and ``model`` (the imagined
 embedding's distance, as the recipe plans). The gap between ``encoder`` and ``model`` is the dynamics
-rung's; between ``truth`` and ``encoder`` the encoder's.
+rung's; between ``truth`` and ``encoder`` the encoder's. ``model+stop`` is ``model`` that stops the episode
+when no poke's imagined embedding is closer to the goal's than the observed one (measured: no help, the
+model predicts that further pokes help).
 """
 from __future__ import annotations
 
@@ -53,11 +55,12 @@ def main() -> None:
     parser.add_argument("--closed-loop", action="store_true",
                         help="also run greedy closed-loop episodes on the grid with each scorer (see below)")
     parser.add_argument("--scorers", default="truth,encoder,model",
-                        help="closed-loop scorers, comma-separated, of truth, encoder, model")
+                        help="closed-loop scorers, comma-separated, of truth, encoder, model, model+stop")
     args = parser.parse_args()
     unknown = sorted(set(args.scorers.split(",")) - {"truth", "encoder", "model", "model+stop"})
     if unknown:
-        parser.error(f"--scorers: unknown scorer(s) {unknown}; expected a comma-separated subset of truth, encoder, model")
+        parser.error(f"--scorers: unknown scorer(s) {unknown}; expected a comma-separated subset of truth, encoder, "
+                     "model, model+stop")
     state = load_checkpoint(args.checkpoint)
     cfg = checkpoint_config(state)
     if cfg.task.name != "synthetic_poke":
