@@ -28,6 +28,7 @@ from torchrl.objectives import LossModule
 
 from deformnet_rl._validation import check_finite
 from deformnet_rl.modules.nerf import PositionalEncoding
+from deformnet_rl.planners.mpc import _goal_key
 
 __all__ = ["EnsembleLinear", "LatentDynamicsEnsemble", "LatentDynamicsEnv", "LatentDynamicsLoss", "LatentMPCPolicy"]
 
@@ -114,10 +115,16 @@ class LatentDynamicsEnsemble(nn.Module):
     def member_predictions(self, embedding: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Every member's next embedding: ``(..., E), (..., A) -> (K, ..., E)``."""
         batch = embedding.shape[:-1]
-        x = torch.cat([embedding, self.action_encoding(action.to(embedding.dtype))], dim=-1)
-        out = self.net(x.reshape(1, -1, x.shape[-1]).expand(self.members, -1, -1))
-        out = out.reshape(self.members, *batch, self.embedding_dim)
-        return out + embedding if self.residual else out
+        flat = embedding.reshape(1, -1, self.embedding_dim).expand(self.members, -1, -1)
+        out = self.step_members(flat, action.reshape(-1, action.shape[-1]))
+        return out.reshape(self.members, *batch, self.embedding_dim)
+
+    def step_members(self, embeddings: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Member ``k``'s next embedding from its own ``embeddings[k]``: ``(K, N, E), (N, A) -> (K, N, E)``
+        (each member rolling out its own predictions, as :class:`LatentDynamicsLoss` trains them)."""
+        encoded = self.action_encoding(action.to(embeddings.dtype)).expand(self.members, -1, -1)
+        out = self.net(torch.cat([embeddings, encoded], dim=-1))
+        return out + embeddings if self.residual else out
 
     def forward(self, embedding: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The ensemble's next embedding (the members' mean): ``(..., E), (..., A) -> (..., E)``."""
@@ -201,7 +208,7 @@ class LatentDynamicsLoss(LossModule):
                 restart = is_init[:, t].reshape(1, -1, 1).to(torch.bool)
                 current = torch.where(restart, embedding[:, t], current)
             # member k rolls its own predictions: the members stay independent models
-            current = _per_member(model, current, action[:, t])
+            current = model.step_members(current, action[:, t])
             open_loop_errors.append((current - target[:, t]).pow(2).sum(-1))
         open_loop_error = torch.stack(open_loop_errors, dim=-1)  # (K, B, T)
         reward_error = model.reward(target, values["goal_embedding"]) - values[("next", "reward")]
@@ -211,14 +218,6 @@ class LatentDynamicsLoss(LossModule):
             "embedding_mse": one_step_error.detach().mean(),
             "reward_mae": reward_error.detach().abs().mean(),
         }, [])
-
-
-def _per_member(model: LatentDynamicsEnsemble, embedding: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """Member ``k``'s next embedding from its own ``embedding[k]``: ``(K, B, E), (B, A) -> (K, B, E)``."""
-    K, B, E = embedding.shape
-    x = torch.cat([embedding, model.action_encoding(action.to(embedding.dtype)).expand(K, -1, -1)], dim=-1)
-    out = model.net(x)
-    return out + embedding if model.residual else out
 
 
 class LatentDynamicsEnv(ModelBasedEnvBase):
@@ -351,8 +350,7 @@ class LatentMPCPolicy(TensorDictModuleBase):
         self.encoder, self.planner = encoder, planner
         self.embedding_key, self.goal_embedding_key, self.action_key = embedding_key, goal_embedding_key, action_key
         keys = list(encoder.in_keys)
-        self.goal_keys = {key: f"goal_{key}" if isinstance(key, str) else (*key[:-1], f"goal_{key[-1]}")
-                          for key in keys}
+        self.goal_keys = {key: _goal_key(key) for key in keys}
         self.in_keys = [*keys, *self.goal_keys.values(), "is_init"]
         self.out_keys = [embedding_key, goal_embedding_key, action_key]
 
