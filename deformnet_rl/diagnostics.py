@@ -180,8 +180,7 @@ def dynamics_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.T
                          f"{tuple(embeddings.shape)} and {tuple(actions.shape)}")
     was = world_model.training
     world_model.eval()
-    with torch.no_grad():
-        predicted = world_model.open_loop(embeddings[:, 0], actions.float())
+    predicted = world_model.open_loop(embeddings[:, 0], actions.float())
     world_model.train(was)
     out, ratios = {}, []
     for k in range(1, T1):
@@ -220,17 +219,18 @@ def reward_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.Ten
     world_model.eval()
     predicted = np.empty((B, T1 - 1, G))
     if isinstance(world_model, LatentDynamicsEnsemble):  # its state is the embedding: the head reads it directly
-        for g in range(G):
-            goal = goal_embeddings[g].expand(B, T1 - 1, -1)
-            predicted[..., g] = world_model.reward(embeddings[:, 1:], goal)[..., 0].numpy()
+        def head(goal):
+            return world_model.reward(embeddings[:, 1:], goal)
     else:
         data = TensorDict({"embedding": embeddings[:, :-1], "action": actions.float(),
                            "next": {"embedding": embeddings[:, 1:]}}, [B, T1 - 1])
         post = world_model.observe(data)
         belief, state = post["next", "belief"], post["next", "state"]  # (B, T, *)
-        for g in range(G):
-            goal = goal_embeddings[g].expand(B, T1 - 1, -1)
-            predicted[..., g] = world_model.reward_predictor(belief, state, goal)[..., 0].numpy()
+
+        def head(goal):
+            return world_model.reward_predictor(belief, state, goal)
+    for g in range(G):
+        predicted[..., g] = head(goal_embeddings[g].expand(B, T1 - 1, -1))[..., 0].numpy()
     world_model.train(was)
     within = [_spearman(predicted[..., g].ravel(), -costs[..., g].ravel()) for g in range(G)]
     return {"reward_spearman": _spearman(predicted.ravel(), -costs.ravel()),

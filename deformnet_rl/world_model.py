@@ -362,7 +362,6 @@ class DeformNetWorldModel(nn.Module):
             next_td["embedding_prediction"] = self.embedding_predictor(next_td["belief"], next_td["state"])
         return TensorDict({"action": actions, "next": next_td}, [*shape, horizon])
 
-    @torch.no_grad()
     def open_loop(self, embedding: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Predicted embeddings after each of ``actions (B, H, A)`` from the posterior of ``embedding (B, E)``:
         ``(B, H, E)`` (the open-loop prediction the diagnostics and figures compare with what happened)."""

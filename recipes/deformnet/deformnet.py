@@ -158,8 +158,8 @@ def main(cfg: DictConfig) -> dict:
     world_model = make_world_model(cfg, encoder, env)
     nerf_loss, dynamics_loss = make_losses(cfg, encoder, renderer, world_model)
     rep_optim = torch.optim.Adam(nerf_loss.parameters(), lr=cfg.representation.lr)
-    dyn_optim = torch.optim.Adam(world_model.parameters(), lr=cfg.dynamics.ensemble.lr if cfg.dynamics.model == "ensemble"
-                                 else cfg.dynamics.lr)
+    dyn_lr = cfg.dynamics.ensemble.lr if cfg.dynamics.model == "ensemble" else cfg.dynamics.lr
+    dyn_optim = torch.optim.Adam(world_model.parameters(), lr=dyn_lr)
     sequences, frames = make_replay_buffer(cfg, out)
     logger = make_logger(cfg, out)
     progress = {"round": 0, "collected": 0, "next_traj_id": 0, "rep_updates": 0, "dyn_updates": 0}
