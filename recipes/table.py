@@ -185,7 +185,11 @@ def _markdown(tasks, order, task_metrics, stats, seeds, episodes_per_seed, faile
         for task in tasks:
             for metric in task_metrics.get(task, []):
                 value = stats.get((task, name, metric))
-                row.append("—" if value is None else f"{value[0]:.3f} ± {value[1]:.3f}")
+                if value is None:
+                    row.append("—")
+                else:  # a row with fewer seeds than asked (failed cells) says how many stand behind it
+                    fewer = f" (n={value[2]})" if value[2] != len(seeds) else ""
+                    row.append(f"{value[0]:.3f} ± {value[1]:.3f}{fewer}")
         lines.append("| " + " | ".join(row) + " |")
     per_seed = {t: sorted(v) for t, v in episodes_per_seed.items()}
     lines += ["", f"Mean ± std over {len(seeds)} seed(s) {seeds} of each seed's mean over its episodes "
