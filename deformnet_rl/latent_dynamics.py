@@ -28,7 +28,8 @@ from torchrl.objectives import LossModule
 
 from deformnet_rl._validation import check_finite
 from deformnet_rl.modules.nerf import PositionalEncoding
-from deformnet_rl.planners.mpc import _goal_key
+from deformnet_rl.planners.mpc import _goal_key, encode_observation_and_goal
+from deformnet_rl.world_model import check_action_spec
 
 __all__ = ["EnsembleLinear", "LatentDynamicsEnsemble", "LatentDynamicsEnv", "LatentDynamicsLoss", "LatentMPCPolicy"]
 
@@ -254,11 +255,7 @@ class LatentDynamicsEnv(ModelBasedEnvBase):
             raise TypeError(f"model: expected a LatentDynamicsEnsemble, got {type(model).__name__}")
         if objective not in _OBJECTIVES:
             raise ValueError(f"objective: expected one of {_OBJECTIVES}, got {objective!r}")
-        if not isinstance(action_spec, TensorSpec):
-            raise TypeError(f"action_spec: expected a torchrl TensorSpec, got {type(action_spec).__name__}")
-        if tuple(action_spec.shape) != (model.action_dim,):
-            raise ValueError(f"action_spec: expected shape ({model.action_dim},) to match the model's action_dim, "
-                             f"got {tuple(action_spec.shape)}")
+        check_action_spec(action_spec, model.action_dim)
         super().__init__(model, device=device, batch_size=torch.Size([]))
         self.objective = objective
         latent = Composite(embedding=Unbounded((model.embedding_dim,), device=self.device),
@@ -354,24 +351,10 @@ class LatentMPCPolicy(TensorDictModuleBase):
         self.in_keys = [*keys, *self.goal_keys.values(), "is_init"]
         self.out_keys = [embedding_key, goal_embedding_key, action_key]
 
-    def _embed(self, tensordict: TensorDictBase, keys: dict) -> torch.Tensor:
-        source = TensorDict({key: tensordict.get(target) for key, target in keys.items()}, tensordict.batch_size,
-                            device=tensordict.device)
-        return self.encoder(source).get(self.embedding_key)
-
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        missing = [key for key in self.goal_keys if tensordict.get(key, None) is None]
-        if missing:
-            raise ValueError(f"LatentMPCPolicy: no observation: missing {missing}")
         with torch.no_grad():
-            embedding = self._embed(tensordict, {key: key for key in self.goal_keys})
-            if all(tensordict.get(key, None) is not None for key in self.goal_keys.values()):
-                goal = self._embed(tensordict, self.goal_keys)
-            else:
-                goal = tensordict.get(self.goal_embedding_key, None)
-                if goal is None:
-                    raise ValueError(f"LatentMPCPolicy: no goal observation {list(self.goal_keys.values())} or "
-                                     f"{self.goal_embedding_key!r} in the tensordict")
+            embedding, goal = encode_observation_and_goal(self.encoder, tensordict, self.goal_keys, self.embedding_key,
+                                                          self.goal_embedding_key, "LatentMPCPolicy")
         shape = tensordict.batch_size
         plan_from = TensorDict({"embedding": embedding, "goal_embedding": goal}, shape, device=embedding.device)
         is_init = tensordict.get("is_init", None)

@@ -389,6 +389,15 @@ def _latent(tensordict: TensorDictBase, model: DeformNetWorldModel, where: str):
     return values
 
 
+def check_action_spec(action_spec, action_dim: int) -> None:
+    """A latent env's action spec must be a TensorSpec of shape ``(action_dim,)`` (the model's action size)."""
+    if not isinstance(action_spec, TensorSpec):
+        raise TypeError(f"action_spec: expected a torchrl TensorSpec, got {type(action_spec).__name__}")
+    if tuple(action_spec.shape) != (action_dim,):
+        raise ValueError(f"action_spec: expected shape ({action_dim},) to match the model's action_dim, got "
+                         f"{tuple(action_spec.shape)}")
+
+
 class DeformNetLatentEnv(ModelBasedEnvBase):
     """A ``ModelBasedEnvBase`` whose step is one RSSM prior transition plus the goal-conditioned reward.
 
@@ -460,11 +469,7 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
         self.objective = objective
         if not isinstance(world_model, DeformNetWorldModel):
             raise TypeError(f"world_model: expected a DeformNetWorldModel, got {type(world_model).__name__}")
-        if not isinstance(action_spec, TensorSpec):
-            raise TypeError(f"action_spec: expected a torchrl TensorSpec, got {type(action_spec).__name__}")
-        if tuple(action_spec.shape) != (world_model.action_dim,):
-            raise ValueError(f"action_spec: expected shape ({world_model.action_dim},) to match the world "
-                             f"model's action_dim, got {tuple(action_spec.shape)}")
+        check_action_spec(action_spec, world_model.action_dim)
         super().__init__(world_model, device=device, batch_size=torch.Size([]))
         latent = Composite(
             state=Unbounded((world_model.state_dim,), device=self.device),

@@ -20,6 +20,36 @@ def _goal_key(key: NestedKey) -> NestedKey:
     return (*key[:-1], f"goal_{key[-1]}")
 
 
+def encode_observation_and_goal(encoder, tensordict: TensorDictBase, goal_keys: dict, embedding_key: NestedKey,
+                                goal_embedding_key: NestedKey, owner: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """The encoder's embedding of the observation and of the goal observation (``goal_keys``: encoder in-key
+    -> goal key), or the input's ``goal_embedding_key`` entry when there is no goal observation; the errors
+    name what is missing, prefixed by ``owner``. Shared by the MPC policies of both latent models."""
+
+    def embed(keys: dict, what: str) -> torch.Tensor:
+        missing = [target for target in keys.values() if tensordict.get(target, None) is None]
+        if missing:
+            raise ValueError(f"{owner}: no {what}: missing {missing}; present keys are "
+                             f"{sorted(map(str, tensordict.keys(True, True)))}")
+        source = TensorDict({key: tensordict.get(target) for key, target in keys.items()},
+                            tensordict.batch_size, device=tensordict.device)
+        embedding = encoder(source).get(embedding_key, None)
+        if embedding is None:
+            raise ValueError(f"{owner}: the encoder did not write {embedding_key!r}")
+        return embedding
+
+    embedding = embed({key: key for key in goal_keys}, "observation")
+    # The goal observation wins over a goal_embedding entry: collectors carry the policy's own
+    # outputs to the next step, and a carried embedding must not shadow a new goal.
+    if all(tensordict.get(key, None) is not None for key in goal_keys.values()):
+        return embedding, embed(goal_keys, "goal observation")
+    goal = tensordict.get(goal_embedding_key, None)
+    if goal is None:
+        raise ValueError(f"{owner}: no goal observation or goal embedding: expected {list(goal_keys.values())} or "
+                         f"{goal_embedding_key!r}; present keys are {sorted(map(str, tensordict.keys(True, True)))}")
+    return embedding, goal
+
+
 class DeformNetMPCPolicy(TensorDictModuleBase):
     """MPC in DeformNet's latent space, usable as the policy of a TorchRL ``Collector``.
 
@@ -130,18 +160,6 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
             default_value=0.0,
         )
 
-    def _embed(self, tensordict: TensorDictBase, keys: dict, what: str) -> torch.Tensor:
-        missing = [target for target in keys.values() if tensordict.get(target, None) is None]
-        if missing:
-            raise ValueError(f"DeformNetMPCPolicy: no {what}: missing {missing}; present keys are "
-                             f"{sorted(map(str, tensordict.keys(True, True)))}")
-        source = TensorDict({key: tensordict.get(target) for key, target in keys.items()},
-                            tensordict.batch_size, device=tensordict.device)
-        embedding = self.encoder(source).get(self.embedding_key, None)
-        if embedding is None:
-            raise ValueError(f"DeformNetMPCPolicy: the encoder did not write {self.embedding_key!r}")
-        return embedding
-
     def _checked(self, value: torch.Tensor, shape: torch.Size, size: int, name: str) -> torch.Tensor:
         if value.shape != (*shape, size):
             raise ValueError(f"DeformNetMPCPolicy: {name}: expected shape {(*shape, size)}, got {tuple(value.shape)}")
@@ -153,20 +171,9 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
         shape = tensordict.batch_size
         action_shape = tuple(self.planner.action_spec.shape)
         with torch.no_grad():
-            embedding = self._checked(
-                self._embed(tensordict, {key: key for key in self.goal_keys}, "observation"),
-                shape, wm.embedding_dim, f"{self.embedding_key!r} of the observation")
-            # The goal observation wins over a goal_embedding entry: collectors carry the policy's own
-            # outputs to the next step, and a carried embedding must not shadow a new goal.
-            if all(tensordict.get(key, None) is not None for key in self.goal_keys.values()):
-                goal = self._embed(tensordict, self.goal_keys, "goal observation")
-            else:
-                goal = tensordict.get(self.goal_embedding_key, None)
-                if goal is None:
-                    raise ValueError(
-                        f"DeformNetMPCPolicy: no goal observation or goal embedding: expected "
-                        f"{list(self.goal_keys.values())} or {self.goal_embedding_key!r}; present keys are "
-                        f"{sorted(map(str, tensordict.keys(True, True)))}")
+            embedding, goal = encode_observation_and_goal(self.encoder, tensordict, self.goal_keys, self.embedding_key,
+                                                          self.goal_embedding_key, "DeformNetMPCPolicy")
+            embedding = self._checked(embedding, shape, wm.embedding_dim, f"{self.embedding_key!r} of the observation")
             goal = self._checked(goal, shape, wm.goal_embedding_dim, repr(self.goal_embedding_key))
 
             previous = tensordict.get("state", None)
