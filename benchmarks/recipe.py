@@ -38,7 +38,7 @@ def main(argv: list[str]) -> None:
         print(f"| {name} | {seconds:.1f} | {seconds / total:.0%} | {stages['peak_rss_mb'][name]:.0f} |")
     print(f"| total (incl. env builds, checkpoints) | {total:.1f} | 100% | |")
     steps = cfg.env.max_steps
-    random_step = stages["seconds"]["collect_random"] / (cfg.collect.random_trajectories * steps)
+    random_step = stages["seconds"]["collect_random"] / (cfg.collect.random_trajectories * (cfg.collect.random_steps or steps))
     if cfg.collect.rounds > 0 and "collect_mpc" in stages["seconds"]:
         mpc_step = stages["seconds"]["collect_mpc"] / (cfg.collect.rounds * cfg.collect.trajectories_per_round * steps)
         print(f"\nMPC step {mpc_step:.2f} s vs random-action step {random_step:.2f} s: x{mpc_step / random_step:.2f} "

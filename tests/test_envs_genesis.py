@@ -122,6 +122,23 @@ def test_reset_restores_the_initial_state_and_reruns_agree(pinch):
     assert np.abs(a["rgb"].astype(int) - b["rgb"].astype(int)).mean() < 0.5
 
 
+def test_a_pinch_on_the_turned_scene_is_the_turned_pinch(pinch):
+    # collect.rotation_augmentation rests on this: the rotated action from the (symmetric) start cube gives
+    # the start result turned by 90 degrees, to the particle-sampling floor (the start cube against itself
+    # turned: measured 2.9 mm CD), while the unturned results differ by several times that.
+    from deformnet_rl.augmentation import quarter_turn_matrix
+
+    action = np.array([0.6, 0.2, -1.0, 0.3, -0.6], dtype=np.float32)
+    obs0, _ = pinch.reset(seed=0)
+    turn = quarter_turn_matrix(1, torch.float64).numpy()
+    floor = _cd(obs0["particles"] @ turn.T, obs0["particles"])
+    after, *_ = pinch.step(action)
+    pinch.reset(seed=0)
+    turned, *_ = pinch.step(pinch.task.rotated_action(action, 1))
+    assert _cd(after["particles"] @ turn.T, turned["particles"]) < 1.3 * floor
+    assert _cd(after["particles"], turned["particles"]) > 4 * floor
+
+
 def test_a_goal_script_replayed_reaches_its_goal(pinch):
     name = "slab_x"
     obs, _ = pinch.reset(options={"goal": name})

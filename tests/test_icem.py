@@ -283,6 +283,22 @@ def test_icem_initial_std_follows_the_bounds():
     assert elites is None
 
 
+def test_icem_init_mean_sets_the_cold_start_mean_and_is_checked():
+    env = _asym_point_mass()
+    planner = ICEMPlanner(env, 4, 1, 8, 2, init_mean=0.0, seed=0)
+    mean, _, _ = planner._initial_distribution(env.reset(), torch.Size([]))
+    assert torch.equal(mean, torch.zeros(4, 2))
+    per_axis = ICEMPlanner(env, 4, 1, 8, 2, init_mean=[0.2, -0.1], seed=0)
+    assert torch.allclose(per_axis._initial_distribution(env.reset(), torch.Size([]))[0][0], torch.tensor([0.2, -0.1]))
+    outside = [float(LOW[0]) - 0.1, 0.0]
+    with pytest.raises(ValueError, match="init_mean: expected finite values inside the action bounds"):
+        ICEMPlanner(env, 4, 1, 8, 2, init_mean=outside)
+    with pytest.raises(ValueError, match="init_mean: expected a scalar or a tensor broadcastable"):
+        ICEMPlanner(env, 4, 1, 8, 2, init_mean=[0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="init_mean"):
+        ICEMPlanner(env, 4, 1, 8, 2, init_mean=float("nan"))
+
+
 # -- warm start -----------------------------------------------------------------------------------------
 
 

@@ -47,6 +47,22 @@ def _cfg(tmp_path, extra=()):
         return compose(config_name="config", overrides=[*TINY, f"output_dir={tmp_path}", *extra])
 
 
+def test_short_random_trajectories_and_rotation_augmentation_errors(tmp_path):
+    from deformnet_rl.checkpoint import load_checkpoint as load
+
+    cfg = _cfg(tmp_path, ["collect.random_steps=2", "collect.rounds=0", "evaluation.episodes=1",
+                          "evaluation.compare_random=false", "evaluation.compare_oracle=false",
+                          "diagnostics.enabled=false"])
+    deformnet.main(cfg)
+    state = load(tmp_path / "checkpoint.pt")
+    assert state["progress"]["collected"] == 3 and state["buffer_len"] == 3 * 2  # 3 trajectories of 2 steps
+    # SyntheticPoke's scene has no quarter-turn symmetry: asking for the augmentation stops before any run
+    with pytest.raises(SystemExit, match=r"collect.rotation_augmentation: task 'synthetic_poke' declares no "
+                                         r"rotation symmetry; tasks that do: \['pinch'\]"):
+        deformnet.main(_cfg(tmp_path / "rot", ["collect.rotation_augmentation=true"]))
+    assert not (tmp_path / "rot" / "checkpoint.pt").exists()
+
+
 def test_nerf_dy_recipe_runs_every_stage(tmp_path):
     """The NeRF-dy recipe (dynamics.model=ensemble, here K=2 MLPs): training, the MPC round, diagnostics,
     evaluation and evaluate-from-checkpoint all go through DeformNet's pipeline."""

@@ -58,6 +58,9 @@ def test_added_key_is_rejected_by_validation():
         ("train_block=0", "train_block: expected a positive integer"),
         ("dynamics.lambda_kl=-0.5", "dynamics.lambda_kl: expected a number >= 0"),
         ("dynamics.lambda_embedding=-1", "dynamics.lambda_embedding: expected a number >= 0"),
+        ("collect.random_steps=9", r"collect.random_steps: expected null or an integer in \[1, env.max_steps=5\]"),
+        ("collect.random_steps=0", "collect.random_steps: expected null or an integer"),
+        ("collect.random_steps=3", r"dynamics.sequence_length \(4\) must not exceed collect.random_steps \(3\)"),
     ],
 )
 def test_bad_values_are_named(override, message):

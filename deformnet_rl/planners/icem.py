@@ -207,6 +207,15 @@ class ICEMPlanner(MPCPlannerBase):
         alpha (float): momentum of the mean/std update, in ``[0, 1)``. Default ``0.1`` (reference).
         init_std (float): initial std as a fraction of the half-range ``(high - low) / 2`` of the bounds.
             Default ``0.5`` (reference ``init_std``; mbrl-lib's ``(high - low)^2 / 16`` variance is the same).
+        init_mean (float or tensor, optional): the sampling mean of a cold start (first call, after
+            :meth:`reset`, or an element with ``is_init``), broadcast to the action shape, inside the bounds.
+            Default ``None``: the middle of the bounds (reference code, mbrl-lib). ``0.0`` is the zero action
+            that TorchRL's ``CEMPlanner`` and pytorch_icem start from; the two differ only for bounds that
+            are not symmetric about zero.
+        warm_init_std (float, optional): the initial std of a warm-started call (the shifted plan of the
+            previous call is its mean), same unit as ``init_std``. Default ``None``: ``init_std``, as in the
+            reference code, which restarts every call from the same std. A smaller value searches near the
+            previous plan, a larger ``init_std`` keeps the cold start's search wide.
         bound_handling (str): how samples meet the action bounds. ``"clip"`` (default, the reference code and
             mbrl-lib): samples are clipped into the bounds and the distribution is fitted to the clipped elites.
             ``"project"``: the distribution lives unconstrained; each sample is clipped only to be evaluated
@@ -268,6 +277,8 @@ class ICEMPlanner(MPCPlannerBase):
         keep_elites_fraction: float = 0.3,
         alpha: float = 0.1,
         init_std: float = 0.5,
+        init_mean: float | Sequence[float] | torch.Tensor | None = None,
+        warm_init_std: float | None = None,
         bound_handling: str = "clip",
         shift_elites: bool = True,
         use_mean_actions: bool = True,
@@ -299,6 +310,8 @@ class ICEMPlanner(MPCPlannerBase):
             raise ValueError(f"alpha: expected a momentum in [0, 1), got {alpha!r}")
         if not (math.isfinite(init_std) and init_std > 0):
             raise ValueError(f"init_std: expected a positive fraction of the half-range, got {init_std!r}")
+        if warm_init_std is not None and not (math.isfinite(warm_init_std) and warm_init_std > 0):
+            raise ValueError(f"warm_init_std: expected None or a positive fraction of the half-range, got {warm_init_std!r}")
         if bound_handling not in ("clip", "project"):
             raise ValueError(f"bound_handling: expected 'clip' or 'project', got {bound_handling!r}")
         if execute not in ("best", "mean"):
@@ -319,6 +332,7 @@ class ICEMPlanner(MPCPlannerBase):
         self.keep_elites_fraction = float(keep_elites_fraction)
         self.alpha = float(alpha)
         self.init_std = float(init_std)
+        self.warm_init_std = self.init_std if warm_init_std is None else float(warm_init_std)
         self.bound_handling = bound_handling
         self.shift_elites = bool(shift_elites)
         self.use_mean_actions = bool(use_mean_actions)
@@ -340,6 +354,19 @@ class ICEMPlanner(MPCPlannerBase):
         self._low = spec.space.low.to(device=device, dtype=self._dtype).expand(spec.shape).clone()
         self._high = spec.space.high.to(device=device, dtype=self._dtype).expand(spec.shape).clone()
         self._action_shape = tuple(spec.shape)
+        if init_mean is None:
+            self._init_mean = (self._high + self._low) / 2
+        else:
+            m = torch.as_tensor(init_mean, dtype=self._dtype, device=device)
+            try:
+                m = m.expand(spec.shape).clone()
+            except RuntimeError:
+                raise ValueError(f"init_mean: expected a scalar or a tensor broadcastable to the action shape "
+                                 f"{tuple(spec.shape)}, got shape {tuple(m.shape)}") from None
+            if not bool(torch.isfinite(m).all()) or bool((m < self._low).any() or (m > self._high).any()):
+                raise ValueError(f"init_mean: expected finite values inside the action bounds "
+                                 f"[{self._low.tolist()}, {self._high.tolist()}], got {m.tolist()}")
+            self._init_mean = m
         if seed is None:
             seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))
         self._generator = torch.Generator(device=device).manual_seed(int(seed))
@@ -498,7 +525,7 @@ class ICEMPlanner(MPCPlannerBase):
 
     def _initial_distribution(self, tensordict: TensorDictBase, batch: torch.Size):
         H, a_nd = self.planning_horizon, len(self._action_shape)
-        center = ((self._high + self._low) / 2).expand(*batch, H, *self._action_shape)
+        center = self._init_mean.expand(*batch, H, *self._action_shape)
         std0 = (self.init_std * (self._high - self._low) / 2).expand(*batch, H, *self._action_shape)
         warm = self._warm
         if warm is None or warm["batch_size"] != batch:
@@ -513,15 +540,16 @@ class ICEMPlanner(MPCPlannerBase):
         # Shift by one step; the new last step repeats the old one (reference ``compute_new_mean``).
         shifted = torch.cat([warm["mean"].narrow(time_dim, 1, H - 1), warm["mean"].narrow(time_dim, H - 1, 1)], time_dim)
         mean = torch.where(vmask, shifted, center)
+        std = torch.where(vmask, (self.warm_init_std * (self._high - self._low) / 2).expand_as(std0), std0)
         elites = None
         if self.shift_elites and self.num_kept_elites > 0:
             prev = warm["elites"].narrow(len(batch), 0, self.num_kept_elites)
-            tail = self._sample(mean, std0, self.num_kept_elites).narrow(time_dim + 1, H - 1, 1)
+            tail = self._sample(mean, std, self.num_kept_elites).narrow(time_dim + 1, H - 1, 1)
             shifted_e = torch.cat([prev.narrow(time_dim + 1, 1, H - 1), tail], time_dim + 1)
             # Elements that were just reset get fresh samples instead of stale elites.
             fresh = self._sample(center, std0, self.num_kept_elites)
             elites = torch.where(vmask.unsqueeze(time_dim), shifted_e, fresh)
-        return mean, std0.clone(), elites
+        return mean, std, elites
 
     @torch.no_grad()
     def plan(self, tensordict: TensorDictBase) -> TensorDictBase:

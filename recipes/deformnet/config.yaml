@@ -41,6 +41,10 @@ env:
 
 collect:
   random_trajectories: 8     # paper: 100
+  rotation_augmentation: false  # also store each trajectory turned by 90/180/270 degrees about z (4x the
+                             # data; tasks with that symmetry: pinch; deformnet_rl.augmentation)
+  random_steps: null         # primitives per random trajectory (null: env.max_steps); fewer, shorter
+                             # trajectories put more of the data near the start state
   rounds: 1                  # MPC data-collection rounds after the first training
   trajectories_per_round: 2
   buffer_size: 2000          # frames kept on disk (LazyMemmapStorage)

@@ -28,6 +28,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_policy,
     make_replay_buffer,
     make_representation,
+    make_rotation_augmenter,
     make_world_model,
     method_label,
     refresh_embeddings,
@@ -110,9 +111,11 @@ class Periodic:
 
 
 def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: int, progress: dict, desc: str,
-            checkpoint: Periodic) -> None:
+            checkpoint: Periodic, augment=None) -> None:
     """Collect ``episodes`` trajectories with a TorchRL ``Collector`` into ``buffer`` (one per batch),
-    checkpointing as often as ``checkpoint`` allows and once at the end."""
+    checkpointing as often as ``checkpoint`` allows and once at the end. ``augment`` (optional) maps a
+    trajectory to extra copies (``collect.rotation_augmentation``), stored after it as trajectories of
+    their own."""
     done_before = progress["collected"]
     remaining = episodes - done_before
     if remaining <= 0:
@@ -121,12 +124,13 @@ def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: i
                           split_trajs=False, reset_at_each_iter=True)
     with tqdm(total=episodes, initial=done_before, desc=desc, unit="traj") as bar:
         for batch in collector:
-            batch = batch.exclude(*UNSTORED_KEYS)
-            traj = batch.get(("collector", "traj_ids"))
-            # ids restart in every collector: offset them so that slices never join two trajectories
-            batch.set(("collector", "traj_ids"), traj - traj.min() + progress["next_traj_id"])
-            progress["next_traj_id"] = int(batch.get(("collector", "traj_ids")).max()) + 1
-            buffer.extend(with_embedding_slots(batch.cpu(), embedding_dim, first_index=len(buffer)))
+            batch = batch.exclude(*UNSTORED_KEYS).cpu()
+            for copy in [batch, *(augment(batch) if augment is not None else [])]:
+                traj = copy.get(("collector", "traj_ids"))
+                # ids restart in every collector: offset them so that slices never join two trajectories
+                copy.set(("collector", "traj_ids"), traj - traj.min() + progress["next_traj_id"])
+                progress["next_traj_id"] = int(copy.get(("collector", "traj_ids")).max()) + 1
+                buffer.extend(with_embedding_slots(copy, embedding_dim, first_index=len(buffer)))
             progress["collected"] += 1
             bar.update(1)
             checkpoint()
@@ -154,6 +158,10 @@ def main(cfg: DictConfig) -> dict:
         peak_rss_mb[stage] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
     env = make_env(cfg, goal_split="train", seed=cfg.seed)
+    try:
+        augment = make_rotation_augmenter(cfg, env)
+    except ValueError as err:
+        raise SystemExit(f"deformnet-rl train: {err}") from None
     encoder, renderer = make_representation(cfg, env)
     world_model = make_world_model(cfg, encoder, env)
     nerf_loss, dynamics_loss = make_losses(cfg, encoder, renderer, world_model)
@@ -225,8 +233,8 @@ def main(cfg: DictConfig) -> dict:
     # -- stage 1: random trajectories ------------------------------------------------------------------
     t0 = time.perf_counter()
     if progress["round"] == 0:
-        collect(env, None, cfg.collect.random_trajectories, max_steps, sequences, emb_dim, progress,
-                "collect (random)", periodic_checkpoint)
+        collect(env, None, cfg.collect.random_trajectories, cfg.collect.random_steps or max_steps, sequences,
+                emb_dim, progress, "collect (random)", periodic_checkpoint, augment)
     mark("collect_random", t0)
 
     # -- held-out data for the diagnostics: random trajectories never stored, and the goals of both splits
@@ -263,7 +271,7 @@ def main(cfg: DictConfig) -> dict:
             stateful = hasattr(policy, "make_tensordict_primer")  # the RSSM's latent rides in the env
             mpc_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if stateful else env
             collect(mpc_env, policy, target_collected, max_steps, sequences, emb_dim, progress,
-                    f"collect (round {round_}, {cfg.planner})", periodic_checkpoint)
+                    f"collect (round {round_}, {cfg.planner})", periodic_checkpoint, augment)
             mark("collect_mpc", t0)
 
         # -- stage 2 + 3, in blocks of `train_block` updates (checkpoint checks between blocks).

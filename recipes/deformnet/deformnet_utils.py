@@ -159,6 +159,14 @@ def validate_config(cfg: DictConfig) -> None:
     if cfg.dynamics.sequence_length > cfg.env.max_steps:
         raise ValueError(f"dynamics.sequence_length ({cfg.dynamics.sequence_length}) must not exceed "
                          f"env.max_steps ({cfg.env.max_steps}): slices are taken inside episodes")
+    random_steps = cfg.collect.random_steps
+    if random_steps is not None:
+        if not isinstance(random_steps, int) or isinstance(random_steps, bool) or not 1 <= random_steps <= cfg.env.max_steps:
+            raise ValueError(f"collect.random_steps: expected null or an integer in [1, env.max_steps={cfg.env.max_steps}], "
+                             f"got {random_steps!r}")
+        if cfg.dynamics.sequence_length > random_steps:
+            raise ValueError(f"dynamics.sequence_length ({cfg.dynamics.sequence_length}) must not exceed "
+                             f"collect.random_steps ({random_steps}): the random trajectories would never be sampled")
 
 
 # ------------------------------------------------------------------------------------------------ env
@@ -304,6 +312,29 @@ def make_planner(cfg: DictConfig, world_model: DeformNetWorldModel | LatentDynam
         return MPPIPlanner(latent_env, advantage, temperature=1.0, planning_horizon=p.horizon,
                            optim_steps=p.optim_steps, num_candidates=p.num_candidates, top_k=p.top_k)
     return None
+
+
+def make_rotation_augmenter(cfg: DictConfig, env):
+    """``collect.rotation_augmentation``: a function mapping a collected trajectory to its three copies turned
+    by 90, 180 and 270 degrees about z (:func:`deformnet_rl.augmentation.rotate_about_z` with the task's
+    ``rotated_action``), or ``None`` when off. A task without the symmetry is an error."""
+    if not cfg.collect.rotation_augmentation:
+        return None
+    from deformnet_rl.augmentation import rotate_about_z
+
+    base = env.base_env if hasattr(env, "base_env") else env
+    task = getattr(base._env.unwrapped, "task", None)
+    if task is None or not task.rotation_symmetric:
+        from deformnet_envs.tasks import rotation_symmetric_tasks
+
+        symmetric = rotation_symmetric_tasks()
+        raise ValueError(f"collect.rotation_augmentation: task {cfg.task.name!r} declares no rotation symmetry; "
+                         f"tasks that do: {symmetric}")
+
+    def rotate_action(action: torch.Tensor, k: int) -> torch.Tensor:
+        return torch.from_numpy(task.rotated_action(action.numpy(), k))
+
+    return lambda batch: [rotate_about_z(batch, k, rotate_action) for k in (1, 2, 3)]
 
 
 def make_oracle_policy(cfg: DictConfig, env, *, required: bool = True):

@@ -104,6 +104,19 @@ class DeformableTask(abc.ABC):
     def goal_scripts(self) -> dict[str, list[list[float]]]:
         """``{goal name: [normalised action, ...]}`` scripted from the initial state."""
 
+    def rotated_action(self, action: np.ndarray, quarter_turns: int) -> np.ndarray:
+        """The normalised action that does to the scene turned by ``quarter_turns * 90`` degrees about the
+        world z axis what ``action`` does to the scene itself, for tasks whose scene (material, tools,
+        domain, cameras) is symmetric under those turns; ``action (..., d)``. Used to augment collected
+        transitions (the recipe's ``collect.rotation_augmentation``). Tasks without the symmetry raise.
+        """
+        raise NotImplementedError(f"task {self.name!r} declares no rotation symmetry")
+
+    @property
+    def rotation_symmetric(self) -> bool:
+        """Whether :meth:`rotated_action` is implemented (the scene is symmetric under quarter turns)."""
+        return type(self).rotated_action is not DeformableTask.rotated_action
+
     def goal_region(self, name: str):
         """Signed distance function of goal ``name``'s target region (``metric = "d2cd"`` tasks only).
 

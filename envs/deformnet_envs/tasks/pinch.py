@@ -96,6 +96,16 @@ class PinchTask(DeformableTask):
         sim.park_tools()
         return substeps
 
+    def rotated_action(self, action: np.ndarray, quarter_turns: int) -> np.ndarray:
+        # The cube, the domain and the workspace are centred on the z axis and the two fingers are equal,
+        # so a quarter turn maps the gripper centre (x, y) -> (-y, x) and its yaw to yaw + 90 degrees,
+        # which is r_z + 1 wrapped into [-1, 1] (a yaw and the yaw + 180 degrees are the same grip).
+        a = np.array(action, dtype=np.float64, copy=True)
+        for _ in range(int(quarter_turns) % 4):
+            a[..., 0], a[..., 1] = -a[..., 1].copy(), a[..., 0].copy()
+            a[..., 3] = np.where(a[..., 3] + 1.0 <= 1.0, a[..., 3] + 1.0, a[..., 3] - 1.0)
+        return a.astype(np.asarray(action).dtype)
+
     def goal_scripts(self) -> dict[str, list[list[float]]]:
         # x, y, z, r_z, d_g normalised; z = -1 is a 5 mm fingertip height, d_g = -1 an 8 mm gap.
         return {

@@ -1,0 +1,91 @@
+"""Symmetry augmentation of collected transitions: the scene turned by quarter turns about the world z axis.
+
+For a task whose scene (material, tools, simulation domain, workspace, camera ring) is symmetric under
+90-degree turns about z, a transition and its turned copy are equally valid: turning every position (point
+clouds, particles, camera poses) and mapping the action by the task's :meth:`rotated_action` gives what the
+turned action does to the turned start. Images stay as they are: turning the cameras with the scene leaves
+what each camera sees unchanged. Pinch's start cube is itself symmetric, so every turned copy of a first
+step is one more first step from the true start state: four times the data near the start for free.
+
+No library provides this for TensorDict transitions with camera poses; the transform is a few exact
+matrix products.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+
+__all__ = ["POSITION_KEYS", "POSE_KEYS", "rotate_about_z", "quarter_turn_matrix"]
+
+# entries whose last dimension starts with world xyz (point clouds (..., N, 6), particles (..., P, 3))
+POSITION_KEYS: tuple[NestedKey, ...] = ("point_cloud", "goal_point_cloud", "particles", "goal_particles",
+                                        ("next", "point_cloud"), ("next", "particles"))
+# camera-to-world poses (..., 4, 4)
+POSE_KEYS: tuple[NestedKey, ...] = ("extrinsics", ("next", "extrinsics"))
+
+
+def quarter_turn_matrix(quarter_turns: int, dtype=torch.float32) -> torch.Tensor:
+    """The exact ``(3, 3)`` rotation by ``quarter_turns * 90`` degrees about z (counter-clockwise)."""
+    c, s = ((1, 0), (0, 1), (-1, 0), (0, -1))[int(quarter_turns) % 4]
+    return torch.tensor([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=dtype)
+
+
+def rotate_about_z(
+    tensordict: TensorDictBase,
+    quarter_turns: int,
+    rotate_action: Callable[[torch.Tensor, int], torch.Tensor],
+    *,
+    action_key: NestedKey = "action",
+    position_keys: Sequence[NestedKey] = POSITION_KEYS,
+    pose_keys: Sequence[NestedKey] = POSE_KEYS,
+) -> TensorDictBase:
+    """A copy of ``tensordict`` with the scene turned by ``quarter_turns * 90`` degrees about world z.
+
+    The xyz of every present ``position_keys`` entry and every ``pose_keys`` camera-to-world pose are
+    turned (about the origin: the tasks' scenes are centred on the z axis), ``action_key`` is mapped by
+    ``rotate_action(action, quarter_turns)``; everything else (images, depths, intrinsics, rewards,
+    metrics, flags) is copied unchanged, since the task's cost is invariant under the joint turn.
+
+    Args:
+        tensordict: transitions of any batch shape.
+        quarter_turns: number of 90-degree turns (any int; taken modulo 4).
+        rotate_action: the task's action map, e.g. ``PinchTask.rotated_action`` wrapped for tensors.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"point_cloud": torch.tensor([[[1.0, 0.0, 0.5, 0.1, 0.2, 0.3]]]),
+        ...                  "action": torch.zeros(1, 2)}, [1])
+        >>> out = rotate_about_z(td, 1, lambda a, k: a + k)
+        >>> out["point_cloud"][0, 0].tolist(), out["action"][0].tolist()
+        ([0.0, 1.0, 0.5, 0.10000000149011612, 0.20000000298023224, 0.30000001192092896], [1.0, 1.0])
+    """
+    k = int(quarter_turns) % 4
+    out = tensordict.clone()
+    if k == 0:
+        return out
+    keys = set(tensordict.keys(True, True))
+    for key in position_keys:
+        if key in keys:
+            value = out.get(key)
+            if value.shape[-1] < 3:
+                raise ValueError(f"rotate_about_z: {key!r} must hold xyz in its last dimension, got shape "
+                                 f"{tuple(value.shape)}")
+            rot = quarter_turn_matrix(k, value.dtype).to(value.device)
+            value = value.clone()
+            value[..., :3] = value[..., :3] @ rot.T
+            out.set(key, value)
+    for key in pose_keys:
+        if key in keys:
+            pose = out.get(key)
+            if pose.shape[-2:] != (4, 4):
+                raise ValueError(f"rotate_about_z: {key!r} must be (..., 4, 4) poses, got {tuple(pose.shape)}")
+            turn = torch.eye(4, dtype=pose.dtype, device=pose.device)
+            turn[:3, :3] = quarter_turn_matrix(k, pose.dtype)
+            out.set(key, turn @ pose)
+    if action_key in keys:
+        action = out.get(action_key)
+        out.set(action_key, torch.as_tensor(rotate_action(action, k), dtype=action.dtype, device=action.device))
+    return out
