@@ -431,7 +431,7 @@ def make_peer(name, env, population, seed):
     raise ValueError(name)
 
 
-def run_peers(problems, planners, budgets, seeds):
+def run_peers(problems, planners, budgets, seeds, first_seed=0):
     results = {}
     for prob in problems:
         factory = PEER_PROBLEMS[prob][0]
@@ -439,7 +439,7 @@ def run_peers(problems, planners, budgets, seeds):
             for budget in budgets:
                 pop = _population_for(name, budget)
                 rets, calls, evals = [], [], []
-                for seed in range(seeds):
+                for seed in range(first_seed, first_seed + seeds):
                     env = factory()
                     meter = Meter(PEER_HORIZON).attach(env)
                     torch.manual_seed(seed)
@@ -457,7 +457,7 @@ def run_peers(problems, planners, budgets, seeds):
         # the best known return: the best cell, or a long reference run of ICEMPlanner (10 iterations of 1,024
         # candidates with the gradient step, about 8,000 evaluations per call), whichever is higher
         rets = []
-        for seed in range(seeds):
+        for seed in range(first_seed, first_seed + seeds):
             env = factory()
             torch.manual_seed(seed)
             planner = ICEMPlanner(env, PEER_HORIZON, 10, 1024, 32, seed=seed, grad_steps=20, init_std=1.0,
