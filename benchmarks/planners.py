@@ -3,6 +3,7 @@
 Planners, all planning on the same TorchRL model env and run in this process:
 
 - ``icem``: :class:`deformnet_rl.planners.ICEMPlanner` with its reference defaults, 3 iterations;
+- ``icem-bounded``: the same with the setting chosen on the bounded problems of ``--peers`` (below);
 - ``icem+grad``: the same with the gradient step (5 Adam steps on the best sequence);
 - ``cem``: TorchRL's ``CEMPlanner``, 5 iterations;
 - ``mppi``: TorchRL's ``MPPIPlanner``, 5 iterations, reward-to-go advantage, temperature 1;
@@ -21,7 +22,8 @@ planner call split into model compute (world-model forward calls), TorchRL rollo
 ``env.rollout`` but outside the model) and the planner's own work (the rest). The plot goes to
 ``docs/figures/planners_cost_vs_samples.png``.
 
-``--peers``: ICEMPlanner (its defaults, and ``bound_handling="project", init_std=1.0``) beside mbrl-lib's
+``--peers``: ICEMPlanner (its defaults, ``bound_handling="project", init_std=1.0``, and ``icem-bounded``:
+``project``, ``init_std=2.0``, ``init_mean=0.0``, ``warm_init_std=0.5``, ``noise_beta=3``) beside mbrl-lib's
 ``ICEMOptimizer`` and pytorch_icem's ``iCEM`` (``make bench-peers`` installs both), closed loop for 12 MPC
 steps with horizon 10 and 4 iterations per call, on four problems with asymmetric action bounds whose
 optimum sits on a bound, at 48 to 3,072 trajectory evaluations per call (each planner's population chosen
@@ -33,7 +35,8 @@ Usage::
 
     .venv/bin/python benchmarks/planners.py              # both problems, 5 seeds
     .venv/bin/python benchmarks/planners.py --quick      # a smaller grid, 2 seeds, for a smoke run
-    .venv/bin/python benchmarks/planners.py --peers      # against mbrl-lib and pytorch_icem (~2 min)
+    .venv/bin/python benchmarks/planners.py --peers      # against mbrl-lib and pytorch_icem (~3 min)
+    .venv/bin/python benchmarks/planners.py --peers --first-seed 5   # the same on held-out seeds 5-9
 """
 from __future__ import annotations
 
@@ -234,6 +237,8 @@ def make_planner(name, env, horizon, population, seed):
         return ICEMPlanner(env, horizon, 3, population, top_k, seed=seed)
     if name == "icem+grad":
         return ICEMPlanner(env, horizon, 3, population, top_k, seed=seed, grad_steps=5)
+    if name == "icem-bounded":
+        return ICEMPlanner(env, horizon, 3, population, top_k, seed=seed, **ICEM_VARIANTS["icem-bounded"])
     if name == "cem":
         return CEMPlanner(env, horizon, 5, population, top_k)
     if name == "mppi":
@@ -417,7 +422,11 @@ def _population_for(name, budget):
     return min(range(2, budget + 1), key=lambda n: (abs(_evaluations_per_call(name, n) - budget), n))
 
 
-ICEM_VARIANTS = {"icem": {}, "icem-project": {"bound_handling": "project", "init_std": 1.0}}
+# icem-bounded: chosen on this benchmark's seeds 0-4 from 24 settings (README "Bounds"); check it on held-out
+# seeds with --first-seed 5.
+ICEM_VARIANTS = {"icem": {}, "icem-project": {"bound_handling": "project", "init_std": 1.0},
+                 "icem-bounded": {"bound_handling": "project", "init_std": 2.0, "init_mean": 0.0,
+                                  "warm_init_std": 0.5, "noise_beta": 3.0}}
 
 
 def make_peer(name, env, population, seed):
@@ -469,9 +478,10 @@ def run_peers(problems, planners, budgets, seeds, first_seed=0):
     return results
 
 
-def report_peers(results, problems, planners, budgets, seeds):
+def report_peers(results, problems, planners, budgets, seeds, first_seed=0):
     print(f"\n## iCEM implementations, closed loop ({PEER_STEPS} MPC steps, horizon {PEER_HORIZON}, "
-          f"{PEER_ITERS} iterations, {seeds} seeds; gap = 1 - return / best known return)\n")
+          f"{PEER_ITERS} iterations, {seeds} seeds ({first_seed}..{first_seed + seeds - 1}); "
+          "gap = 1 - return / best known return)\n")
     for prob in problems:
         print(f"**{prob}**: {PEER_PROBLEMS[prob][1]}; best known return {results[(prob, 'best')]:.4f}\n")
         print("| budget (evals/call) | " + " | ".join(f"{n} return (gap) | {n} evals, ms/call" for n in planners) + " |")
@@ -497,7 +507,7 @@ def report_peers(results, problems, planners, budgets, seeds):
                 r = results[(prob, mine, b)]["return"]
                 top = max(results[(prob, n, b)]["return"] for n in peers)
                 if r < top - 1e-9 * abs(top):  # equal returns (both on the optimum) count as a tie
-                    fails.append(f"{prob} at {b}: {r:.4f} < {top:.4f}")
+                    fails.append(f"{prob} at {b}: {r:.4f} < {top:.4f} (by {100 * (top - r) / abs(top):.3f}%)")
         print(f"target ({mine}: ICEMPlanner with {settings}): mean return >= the better peer's at every budget "
               f"on every problem: {'met' if not fails else 'NOT met in ' + str(len(fails)) + ' of ' + str(len(problems) * len(budgets)) + ' cells (' + '; '.join(fails) + ')'}")
         if "mbrl-icem" in planners:
@@ -513,6 +523,7 @@ def main():
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--quick", action="store_true", help="small grid and 2 seeds (smoke run)")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--first-seed", type=int, default=0, help="--peers: seeds first_seed .. first_seed + seeds - 1")
     parser.add_argument("--peers", action="store_true",
                         help="ICEMPlanner against mbrl-lib's and pytorch_icem's iCEM on bounded problems, by budget")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "docs", "figures",
@@ -528,11 +539,11 @@ def main():
         budgets = PEER_BUDGETS if not args.quick else (48, 384)
         seeds = 2 if args.quick else args.seeds
         t = time.perf_counter()
-        results = run_peers(problems, peers, budgets, seeds)
-        report_peers(results, problems, peers, budgets, seeds)
+        results = run_peers(problems, peers, budgets, seeds, args.first_seed)
+        report_peers(results, problems, peers, budgets, seeds, args.first_seed)
         print(f"total wall time {time.perf_counter() - t:.0f} s (torch threads: {args.threads})")
         return
-    planners = ["icem", "icem+grad", "cem", "mppi"] + (["mbrl-icem"] if HAVE_MBRL else [])
+    planners = ["icem", "icem-bounded", "icem+grad", "cem", "mppi"] + (["mbrl-icem"] if HAVE_MBRL else [])
     if not HAVE_MBRL:
         print("mbrl-lib not importable: its ICEMOptimizer is left out (pip install --no-deps mbrl==0.2.0 termcolor)")
     small = [8, 16, 32, 64, 128]

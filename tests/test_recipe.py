@@ -7,6 +7,7 @@ import sys
 import time
 
 import pytest
+import torch
 from hydra import compose, initialize_config_module
 
 from deformnet_recipes.deformnet import deformnet
@@ -61,6 +62,25 @@ def test_short_random_trajectories_and_rotation_augmentation_errors(tmp_path):
                                          r"rotation symmetry; tasks that do: \['pinch'\]"):
         deformnet.main(_cfg(tmp_path / "rot", ["collect.rotation_augmentation=true"]))
     assert not (tmp_path / "rot" / "checkpoint.pt").exists()
+
+
+def test_two_collector_workers_store_every_trajectory_once(tmp_path):
+    """collect.workers=2: TorchRL's multi-process collector, random and MPC trajectories; an odd count
+    leaves no extra trajectory in the buffer, ids never collide, workers draw different trajectories."""
+    from tensordict import TensorDict
+
+    cfg = _cfg(tmp_path, ["collect.workers=2", "collect.random_trajectories=3", "collect.trajectories_per_round=3",
+                          "evaluation.episodes=1", "evaluation.compare_random=false",
+                          "evaluation.compare_oracle=false", "diagnostics.enabled=false"])
+    deformnet.main(cfg)
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    steps = cfg.env.max_steps
+    assert state["progress"]["collected"] == 6 and state["buffer_len"] == 6 * steps
+    stored = TensorDict.load_memmap(tmp_path / "buffer" / "storage")[: 6 * steps]
+    ids = stored["collector", "traj_ids"].reshape(6, steps)
+    assert (ids == ids[:, :1]).all() and ids[:, 0].tolist() == list(range(6))
+    first = stored["action"].reshape(6, steps, -1)[:, 0]
+    assert torch.cdist(first, first).add(torch.eye(6)).min() > 1e-4  # no two trajectories alike
 
 
 def test_nerf_dy_recipe_runs_every_stage(tmp_path):

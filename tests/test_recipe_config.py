@@ -60,6 +60,7 @@ def test_added_key_is_rejected_by_validation():
         ("dynamics.lambda_embedding=-1", "dynamics.lambda_embedding: expected a number >= 0"),
         ("collect.random_steps=9", r"collect.random_steps: expected null or an integer in \[1, env.max_steps=5\]"),
         ("collect.random_steps=0", "collect.random_steps: expected null or an integer"),
+        ("collect.workers=0", "collect.workers: expected a positive integer"),
         ("collect.random_steps=3", r"dynamics.sequence_length \(4\) must not exceed collect.random_steps \(3\)"),
     ],
 )

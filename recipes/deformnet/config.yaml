@@ -48,6 +48,7 @@ collect:
   rounds: 1                  # MPC data-collection rounds after the first training
   trajectories_per_round: 2
   buffer_size: 2000          # frames kept on disk (LazyMemmapStorage)
+  workers: 1                 # environment processes (TorchRL's multi-process Collector); each builds its own scene
 
 representation:
   deformation_dim: 64

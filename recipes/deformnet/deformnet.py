@@ -6,6 +6,8 @@ was killed, from its last checkpoint.
 """
 from __future__ import annotations
 
+import functools
+import math
 import resource
 import time
 from pathlib import Path
@@ -29,6 +31,8 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_replay_buffer,
     make_representation,
     make_rotation_augmenter,
+    make_worker_env,
+    make_worker_policy,
     make_world_model,
     method_label,
     refresh_embeddings,
@@ -111,28 +115,43 @@ class Periodic:
 
 
 def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: int, progress: dict, desc: str,
-            checkpoint: Periodic, augment=None) -> None:
+            checkpoint: Periodic, augment=None, parallel: tuple | None = None) -> None:
     """Collect ``episodes`` trajectories with a TorchRL ``Collector`` into ``buffer`` (one per batch),
     checkpointing as often as ``checkpoint`` allows and once at the end. ``augment`` (optional) maps a
     trajectory to extra copies (``collect.rotation_augmentation``), stored after it as trajectories of
-    their own."""
+    their own. ``parallel = (workers, create_env_fn, policy_factory, seed)`` collects with ``workers``
+    processes (TorchRL's multi-process collector, one trajectory per worker per batch, seeds from ``seed``);
+    ``policy_factory`` is ``None`` for random actions."""
     done_before = progress["collected"]
     remaining = episodes - done_before
     if remaining <= 0:
         return
-    collector = Collector(env, policy, frames_per_batch=max_steps, total_frames=remaining * max_steps,
-                          split_trajs=False, reset_at_each_iter=True)
+    if parallel is None:
+        collector = Collector(env, policy, frames_per_batch=max_steps, total_frames=remaining * max_steps,
+                              split_trajs=False, reset_at_each_iter=True)
+    else:
+        workers, create_env_fn, policy_factory, seed = parallel
+        batches = math.ceil(remaining / workers)
+        collector = Collector(create_env_fn, policy_factory=policy_factory, num_collectors=workers, sync=True,
+                              frames_per_batch=workers * max_steps, total_frames=batches * workers * max_steps,
+                              split_trajs=False, reset_at_each_iter=True)
+        collector.set_seed(seed)
     with tqdm(total=episodes, initial=done_before, desc=desc, unit="traj") as bar:
         for batch in collector:
             batch = batch.exclude(*UNSTORED_KEYS).cpu()
-            for copy in [batch, *(augment(batch) if augment is not None else [])]:
-                traj = copy.get(("collector", "traj_ids"))
-                # ids restart in every collector: offset them so that slices never join two trajectories
-                copy.set(("collector", "traj_ids"), traj - traj.min() + progress["next_traj_id"])
-                progress["next_traj_id"] = int(copy.get(("collector", "traj_ids")).max()) + 1
-                buffer.extend(with_embedding_slots(copy, embedding_dim, first_index=len(buffer)))
-            progress["collected"] += 1
-            bar.update(1)
+            # one trajectory per worker: (workers, T) from the multi-process collector, (T,) from one process
+            trajectories = batch.unbind(0) if batch.ndim == 2 else [batch]
+            for traj in trajectories:
+                if progress["collected"] >= episodes:
+                    break  # the last batch of a parallel collection may hold more than were asked for
+                for copy in [traj, *(augment(traj) if augment is not None else [])]:
+                    ids = copy.get(("collector", "traj_ids"))
+                    # ids restart in every collector: offset them so that slices never join two trajectories
+                    copy.set(("collector", "traj_ids"), ids - ids.min() + progress["next_traj_id"])
+                    progress["next_traj_id"] = int(copy.get(("collector", "traj_ids")).max()) + 1
+                    buffer.extend(with_embedding_slots(copy, embedding_dim, first_index=len(buffer)))
+                progress["collected"] += 1
+                bar.update(1)
             checkpoint()
     collector.shutdown()
     checkpoint.force()
@@ -230,11 +249,20 @@ def main(cfg: DictConfig) -> dict:
     max_steps = cfg.env.max_steps
     emb_dim = encoder.embedding_dim
 
+    def parallel(policy_factory):
+        """``collect``'s multi-process setting for ``collect.workers > 1`` (``None``: this process). Worker
+        seeds follow the run's seed and how many trajectories are already stored, so a resumed run draws
+        what an uninterrupted one would have drawn next, never a repeat."""
+        if cfg.collect.workers == 1:
+            return None
+        env_fn = functools.partial(make_worker_env, cfg, policy_factory is not None)
+        return cfg.collect.workers, env_fn, policy_factory, cfg.seed + 1_000_003 * (1 + progress["collected"])
+
     # -- stage 1: random trajectories ------------------------------------------------------------------
     t0 = time.perf_counter()
     if progress["round"] == 0:
         collect(env, None, cfg.collect.random_trajectories, cfg.collect.random_steps or max_steps, sequences,
-                emb_dim, progress, "collect (random)", periodic_checkpoint, augment)
+                emb_dim, progress, "collect (random)", periodic_checkpoint, augment, parallel(None))
     mark("collect_random", t0)
 
     # -- held-out data for the diagnostics: random trajectories never stored, and the goals of both splits
@@ -270,8 +298,12 @@ def main(cfg: DictConfig) -> dict:
             policy = make_policy(cfg, encoder.eval(), world_model.eval(), env)
             stateful = hasattr(policy, "make_tensordict_primer")  # the RSSM's latent rides in the env
             mpc_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if stateful else env
+            factory = None if policy is None else functools.partial(
+                make_worker_policy, cfg, env.action_spec.clone(),
+                {k: v.detach().clone() for k, v in encoder.state_dict().items()},
+                {k: v.detach().clone() for k, v in world_model.state_dict().items()})
             collect(mpc_env, policy, target_collected, max_steps, sequences, emb_dim, progress,
-                    f"collect (round {round_}, {cfg.planner})", periodic_checkpoint, augment)
+                    f"collect (round {round_}, {cfg.planner})", periodic_checkpoint, augment, parallel(factory))
             mark("collect_mpc", t0)
 
         # -- stage 2 + 3, in blocks of `train_block` updates (checkpoint checks between blocks).

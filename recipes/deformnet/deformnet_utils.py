@@ -136,7 +136,7 @@ def validate_config(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if value not in allowed:
             raise ValueError(f"{key}: expected one of {list(allowed)}, got {value!r}")
-    positive = ["collect.random_trajectories", "representation.batch_size", "representation.num_rays",
+    positive = ["collect.random_trajectories", "collect.workers", "representation.batch_size", "representation.num_rays",
                 "dynamics.batch_size", "dynamics.sequence_length", "planning.horizon", "planning.optim_steps",
                 "planning.num_candidates", "planning.top_k", "evaluation.episodes", "env.num_points",
                 "env.max_steps", "train_block", "dynamics.ensemble.members", "dynamics.ensemble.hidden_dim",
@@ -372,6 +372,37 @@ def make_policy(cfg: DictConfig, encoder, world_model, env):
     if isinstance(world_model, LatentDynamicsEnsemble):
         return LatentMPCPolicy(encoder_module, planner)
     return DeformNetMPCPolicy(encoder_module, world_model, planner)
+
+
+class _ActionSpecOnly:
+    """Stands in for the env where only its action spec is read (models and planners in workers)."""
+
+    def __init__(self, action_spec):
+        self.action_spec = action_spec
+
+
+def make_worker_policy(cfg: DictConfig, action_spec, encoder_state: dict, world_model_state: dict):
+    """``policy_factory`` of a collector worker (``collect.workers > 1``): the MPC policy rebuilt in the
+    worker from the current weights (the planners hold ``torch.Generator`` objects, which do not pickle)."""
+    env = _ActionSpecOnly(action_spec)
+    encoder, _ = make_representation(cfg, env)
+    encoder.load_state_dict(encoder_state)
+    world_model = make_world_model(cfg, encoder, env)
+    world_model.load_state_dict(world_model_state)
+    return make_policy(cfg, encoder.eval(), world_model.eval(), env)
+
+
+def make_worker_env(cfg: DictConfig, mpc: bool):
+    """``create_env_fn`` of a collector worker: its own task env (its own simulator scene), with the MPC
+    policy's latent primer when the policy carries a recurrent latent (the RSSM)."""
+    env = make_env(cfg, goal_split="train")
+    if mpc:
+        shapes = _ActionSpecOnly(env.action_spec)
+        encoder, _ = make_representation(cfg, shapes)
+        policy = make_policy(cfg, encoder, make_world_model(cfg, encoder, shapes), shapes)
+        if hasattr(policy, "make_tensordict_primer"):
+            env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False)
+    return env
 
 
 # ---------------------------------------------------------------------------------------------- data
