@@ -299,6 +299,25 @@ def test_icem_init_mean_sets_the_cold_start_mean_and_is_checked():
         ICEMPlanner(env, 4, 1, 8, 2, init_mean=float("nan"))
 
 
+def test_icem_warm_init_std_sets_the_std_of_warm_started_calls_only():
+    env = _asym_point_mass()
+    planner = ICEMPlanner(env, 4, 2, 16, 4, init_std=2.0, warm_init_std=0.25, seed=0)
+    half = (HIGH - LOW) / 2
+    _, std, _ = planner._initial_distribution(env.reset(), torch.Size([]))
+    assert torch.allclose(std, (2.0 * half).expand(4, 2))  # cold start
+    planner(env.reset())
+    _, std, _ = planner._initial_distribution(env.reset(), torch.Size([]))
+    assert torch.allclose(std, (0.25 * half).expand(4, 2))  # warm start
+    # an element that was just reset (is_init) starts cold again
+    batched = env.reset().expand(2).clone()
+    planner(batched)
+    batched.set("is_init", torch.tensor([[True], [False]]))
+    _, std, _ = planner._initial_distribution(batched, torch.Size([2]))
+    assert torch.allclose(std[0], (2.0 * half).expand(4, 2)) and torch.allclose(std[1], (0.25 * half).expand(4, 2))
+    with pytest.raises(ValueError, match="warm_init_std: expected None or a positive fraction"):
+        ICEMPlanner(env, 4, 2, 16, 4, warm_init_std=0.0)
+
+
 # -- warm start -----------------------------------------------------------------------------------------
 
 
