@@ -495,6 +495,16 @@ def report_peers(results, problems, planners, budgets, seeds, first_seed=0):
                 cells += [f"{r['return']:.4f} ± {r['std']:.4f} ({100 * gap:.1f}%)", f"{r['evals']:.0f}, {r['call_ms']:.1f}"]
             print(f"| {b} | " + " | ".join(cells) + " |")
         print()
+    print("### Summary: gap to the best known return (time per call)\n")
+    print("| problem | evals/call | " + " | ".join(planners) + " |")
+    print("|---|---|" + "---|" * len(planners))
+    for prob in problems:
+        best = results[(prob, "best")]
+        for b in budgets:
+            cells = [f"{100 * (best - results[(prob, n, b)]['return']) / abs(best):.1f}% "
+                     f"({results[(prob, n, b)]['call_ms']:.1f} ms)" for n in planners]
+            print(f"| {prob} | {b} | " + " | ".join(cells) + " |")
+    print()
     ours = [n for n in planners if n in ICEM_VARIANTS]
     peers = [n for n in planners if n not in ICEM_VARIANTS]
     if not ours or not peers:

@@ -116,7 +116,7 @@ def pairwise_chamfer(particles_a, particles_b) -> np.ndarray:
     neighbours from k-d trees), computed with one tree per set instead of two per pair: each set of ``b`` is
     queried with every point of ``a`` at once and each set of ``a`` with every point of ``b``, so the
     ``A * B`` pairs cost ``A + B`` tree builds and as many batched queries (for the relabeling pool,
-    thousands of stored states against 64 goals, that was the slow part).
+    thousands of stored states against 64 goals, that was the slow part); the queries use every core.
     """
     a = np.asarray(torch.as_tensor(particles_a, dtype=torch.float64))
     b = np.asarray(torch.as_tensor(particles_b, dtype=torch.float64))
@@ -126,9 +126,9 @@ def pairwise_chamfer(particles_a, particles_b) -> np.ndarray:
     out = np.zeros((A, B))
     flat_a, flat_b = a.reshape(-1, 3), b.reshape(-1, 3)
     for j in range(B):  # a -> b[j], every a at once
-        out[:, j] += cKDTree(b[j]).query(flat_a, k=1)[0].reshape(A, P).mean(1)
+        out[:, j] += cKDTree(b[j]).query(flat_a, k=1, workers=-1)[0].reshape(A, P).mean(1)
     for i in range(A):  # b -> a[i], every b at once
-        out[i, :] += cKDTree(a[i]).query(flat_b, k=1)[0].reshape(B, Q).mean(1)
+        out[i, :] += cKDTree(a[i]).query(flat_b, k=1, workers=-1)[0].reshape(B, Q).mean(1)
     return out
 
 
