@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import gymnasium as gym
 
+from deformnet_envs.tasks import TASK_CLASSES
+
 __all__ = ["TASKS", "make_pile", "make_pinch", "make_poke", "make_push", "make_transport", "make_write"]
 
 
@@ -31,12 +33,12 @@ def _factory(task_path: str):
     return make
 
 
-make_pinch = _factory("deformnet_envs.tasks.pinch:PinchTask")
-make_poke = _factory("deformnet_envs.tasks.poke:PokeTask")
-make_write = _factory("deformnet_envs.tasks.write:WriteTask")
-make_push = _factory("deformnet_envs.tasks.push:PushTask")
-make_pile = _factory("deformnet_envs.tasks.pile:PileTask")
-make_transport = _factory("deformnet_envs.tasks.transport:TransportTask")
+make_pinch = _factory(TASK_CLASSES["pinch"])
+make_poke = _factory(TASK_CLASSES["poke"])
+make_write = _factory(TASK_CLASSES["write"])
+make_push = _factory(TASK_CLASSES["push"])
+make_pile = _factory(TASK_CLASSES["pile"])
+make_transport = _factory(TASK_CLASSES["transport"])
 
 TASKS = {
     "Pinch": make_pinch, "Poke": make_poke, "Write": make_write,

@@ -1,19 +1,20 @@
 """Deformable tasks: scene, normalised primitive action space, scripted goals and cost."""
 
-_TASK_CLASSES = {"pinch": "pinch:PinchTask", "poke": "poke:PokeTask", "write": "write:WriteTask",
-                 "push": "push:PushTask", "pile": "pile:PileTask", "transport": "transport:TransportTask"}
+# task name -> "module:class" of its DeformableTask (imported on use: the modules need the simulator's deps)
+TASK_CLASSES = {name: f"deformnet_envs.tasks.{name}:{cls}" for name, cls in (
+    ("pinch", "PinchTask"), ("poke", "PokeTask"), ("write", "WriteTask"), ("push", "PushTask"),
+    ("pile", "PileTask"), ("transport", "TransportTask"))}
 
 
 def rotation_symmetric_tasks() -> list[str]:
     """Names of the tasks whose scene is symmetric under quarter turns about z (``rotated_action``)."""
     import importlib
 
-    from deformnet_envs.tasks.base import DeformableTask
+    from deformnet_envs.tasks.base import declares_rotation_symmetry
 
     names = []
-    for name, path in _TASK_CLASSES.items():
+    for name, path in TASK_CLASSES.items():
         module, cls = path.split(":")
-        task_cls = getattr(importlib.import_module(f"deformnet_envs.tasks.{module}"), cls)
-        if task_cls.rotated_action is not DeformableTask.rotated_action:
+        if declares_rotation_symmetry(getattr(importlib.import_module(module), cls)):
             names.append(name)
     return names

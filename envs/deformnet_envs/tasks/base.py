@@ -115,7 +115,7 @@ class DeformableTask(abc.ABC):
     @property
     def rotation_symmetric(self) -> bool:
         """Whether :meth:`rotated_action` is implemented (the scene is symmetric under quarter turns)."""
-        return type(self).rotated_action is not DeformableTask.rotated_action
+        return declares_rotation_symmetry(type(self))
 
     def goal_region(self, name: str):
         """Signed distance function of goal ``name``'s target region (``metric = "d2cd"`` tasks only).
@@ -153,6 +153,11 @@ class DeformableTask(abc.ABC):
         if which == "train":
             return tuple(n for n in names if n not in self.test_goals)
         raise ValueError(f"goal_split: expected 'train', 'test' or 'all', got {which!r}")
+
+
+def declares_rotation_symmetry(task_cls: type) -> bool:
+    """Whether a task class overrides :meth:`DeformableTask.rotated_action`."""
+    return task_cls.rotated_action is not DeformableTask.rotated_action
 
 
 def frame_xy(yaw: float) -> tuple[np.ndarray, np.ndarray]:
