@@ -35,6 +35,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_env,
     make_representation,
     make_world_model,
+    unwrapped_env,
 )
 from deformnet_rl.checkpoint import load_checkpoint
 
@@ -49,7 +50,7 @@ def rank_actions(run: Path, n_random: int, seed: int = 0) -> dict:
     world_model = make_world_model(cfg, encoder, env)
     world_model.load_state_dict(state["world_model"])
     encoder.eval(), world_model.eval()
-    raw = env.base_env._env.unwrapped
+    raw = unwrapped_env(env)
     if not hasattr(raw, "task"):
         raise SystemExit(f"action_ranking: task {cfg.task.name!r} has no scripted goals on a simulator")
     scripts = raw.task.goal_scripts()

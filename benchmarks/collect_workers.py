@@ -33,7 +33,7 @@ def time_collection(task: str, preset: str, trajectories: int, workers: int) -> 
         progress = {"collected": 0, "next_traj_id": 0}
         t0 = time.perf_counter()
         env = make_env(cfg, goal_split="train", seed=cfg.seed) if workers == 1 else None
-        parallel = None if workers == 1 else (workers, functools.partial(make_worker_env, cfg, False), None, cfg.seed)
+        parallel = None if workers == 1 else (workers, functools.partial(make_worker_env, cfg), None, cfg.seed)
         collect(env, None, trajectories, cfg.env.max_steps, sequences, 64, progress, f"{workers} worker(s)",
                 Periodic(lambda: None, 1e9), parallel=parallel)
         seconds = time.perf_counter() - t0

@@ -74,9 +74,7 @@ def rotate_about_z(
                 raise ValueError(f"rotate_about_z: {key!r} must hold xyz in its last dimension, got shape "
                                  f"{tuple(value.shape)}")
             rot = quarter_turn_matrix(k, value.dtype).to(value.device)
-            value = value.clone()
-            value[..., :3] = value[..., :3] @ rot.T
-            out.set(key, value)
+            value[..., :3] = value[..., :3] @ rot.T  # in place: ``out`` is a copy
     for key in pose_keys:
         if key in keys:
             pose = out.get(key)

@@ -249,20 +249,26 @@ def main(cfg: DictConfig) -> dict:
     max_steps = cfg.env.max_steps
     emb_dim = encoder.embedding_dim
 
-    def parallel(policy_factory):
-        """``collect``'s multi-process setting for ``collect.workers > 1`` (``None``: this process). Worker
-        seeds follow the run's seed and how many trajectories are already stored, so a resumed run draws
-        what an uninterrupted one would have drawn next, never a repeat."""
+    def parallel(policy=None):
+        """``collect``'s multi-process setting for ``collect.workers > 1`` (``None``: this process): each
+        worker rebuilds ``policy`` from its current weights (``None``: random actions). Worker seeds follow
+        the run's seed and how many trajectories are already stored, so a resumed run draws what an
+        uninterrupted one would have drawn next, never a repeat."""
         if cfg.collect.workers == 1:
             return None
-        env_fn = functools.partial(make_worker_env, cfg, policy_factory is not None)
-        return cfg.collect.workers, env_fn, policy_factory, cfg.seed + 1_000_003 * (1 + progress["collected"])
+        factory = primer = None
+        if policy is not None:
+            weights = [{k: v.detach().clone() for k, v in m.state_dict().items()} for m in (encoder, world_model)]
+            factory = functools.partial(make_worker_policy, cfg, env.action_spec.clone(), *weights)
+            primer = policy.make_tensordict_primer() if hasattr(policy, "make_tensordict_primer") else None
+        env_fn = functools.partial(make_worker_env, cfg, primer)
+        return cfg.collect.workers, env_fn, factory, cfg.seed + 1_000_003 * (1 + progress["collected"])
 
     # -- stage 1: random trajectories ------------------------------------------------------------------
     t0 = time.perf_counter()
     if progress["round"] == 0:
         collect(env, None, cfg.collect.random_trajectories, cfg.collect.random_steps or max_steps, sequences,
-                emb_dim, progress, "collect (random)", periodic_checkpoint, augment, parallel(None))
+                emb_dim, progress, "collect (random)", periodic_checkpoint, augment, parallel())
     mark("collect_random", t0)
 
     # -- held-out data for the diagnostics: random trajectories never stored, and the goals of both splits
@@ -298,12 +304,8 @@ def main(cfg: DictConfig) -> dict:
             policy = make_policy(cfg, encoder.eval(), world_model.eval(), env)
             stateful = hasattr(policy, "make_tensordict_primer")  # the RSSM's latent rides in the env
             mpc_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if stateful else env
-            factory = None if policy is None else functools.partial(
-                make_worker_policy, cfg, env.action_spec.clone(),
-                {k: v.detach().clone() for k, v in encoder.state_dict().items()},
-                {k: v.detach().clone() for k, v in world_model.state_dict().items()})
             collect(mpc_env, policy, target_collected, max_steps, sequences, emb_dim, progress,
-                    f"collect (round {round_}, {cfg.planner})", periodic_checkpoint, augment, parallel(factory))
+                    f"collect (round {round_}, {cfg.planner})", periodic_checkpoint, augment, parallel(policy))
             mark("collect_mpc", t0)
 
         # -- stage 2 + 3, in blocks of `train_block` updates (checkpoint checks between blocks).

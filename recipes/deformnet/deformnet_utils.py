@@ -231,6 +231,13 @@ def make_env(cfg: DictConfig, *, goal_split: str = "train", seed: int | None = N
     return env
 
 
+def unwrapped_env(env):
+    """The gymnasium task env under the TorchRL wrappers of :func:`make_env` (its ``task``, ``goal_scripts``,
+    ``oracle_dynamics``, ...)."""
+    base = env.base_env if hasattr(env, "base_env") else env
+    return base._env.unwrapped
+
+
 # ------------------------------------------------------------------------------------ representation
 def make_representation(cfg: DictConfig, env) -> tuple[PointNetEncoder, NeRFRenderer]:
     """PointNet encoder + conditional NeRF renderer sized by ``cfg.representation``."""
@@ -322,8 +329,7 @@ def make_rotation_augmenter(cfg: DictConfig, env):
         return None
     from deformnet_rl.augmentation import rotate_about_z
 
-    base = env.base_env if hasattr(env, "base_env") else env
-    task = getattr(base._env.unwrapped, "task", None)
+    task = getattr(unwrapped_env(env), "task", None)
     if task is None or not task.rotation_symmetric:
         from deformnet_envs.tasks import rotation_symmetric_tasks
 
@@ -347,8 +353,7 @@ def make_oracle_policy(cfg: DictConfig, env, *, required: bool = True):
     """
     from deformnet_rl.planners.oracle import SimOraclePolicy
 
-    base = env.base_env if hasattr(env, "base_env") else env
-    raw = base._env.unwrapped
+    raw = unwrapped_env(env)
     if not hasattr(raw, "oracle_dynamics"):
         if required:
             raise ValueError(f"planner=sim_oracle: task {cfg.task.name!r} has no cheap simulator model "
@@ -392,17 +397,11 @@ def make_worker_policy(cfg: DictConfig, action_spec, encoder_state: dict, world_
     return make_policy(cfg, encoder.eval(), world_model.eval(), env)
 
 
-def make_worker_env(cfg: DictConfig, mpc: bool):
-    """``create_env_fn`` of a collector worker: its own task env (its own simulator scene), with the MPC
-    policy's latent primer when the policy carries a recurrent latent (the RSSM)."""
+def make_worker_env(cfg: DictConfig, primer=None):
+    """``create_env_fn`` of a collector worker: its own task env (its own simulator scene), with ``primer``
+    (the MPC policy's ``make_tensordict_primer()``) when the policy carries a recurrent latent (the RSSM)."""
     env = make_env(cfg, goal_split="train")
-    if mpc:
-        shapes = _ActionSpecOnly(env.action_spec)
-        encoder, _ = make_representation(cfg, shapes)
-        policy = make_policy(cfg, encoder, make_world_model(cfg, encoder, shapes), shapes)
-        if hasattr(policy, "make_tensordict_primer"):
-            env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False)
-    return env
+    return env if primer is None else TransformedEnv(env, primer, auto_unwrap=False)
 
 
 # ---------------------------------------------------------------------------------------------- data

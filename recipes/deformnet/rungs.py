@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from deformnet_recipes.deformnet.deformnet_utils import unwrapped_env
 from deformnet_recipes.deformnet.evaluation import save_figure
 from deformnet_rl.diagnostics import (
     dynamics_diagnostics,
@@ -26,12 +27,6 @@ from deformnet_rl.diagnostics import (
 __all__ = ["collect_heldout", "goal_set", "measure_rungs", "save_rungs_figure"]
 
 _HELDOUT_KEYS = ("point_cloud", "rgb", "depth", "intrinsics", "extrinsics", "particles")
-
-
-def _raw(env):
-    """The gymnasium task env under the TorchRL wrappers."""
-    base = env.base_env if hasattr(env, "base_env") else env
-    return base._env.unwrapped
 
 
 @torch.no_grad()
@@ -52,7 +47,7 @@ def collect_heldout(env, trajectories: int, max_steps: int, *, seed: int) -> Ten
 
 def goal_set(env, split: str) -> dict:
     """The split's goals: names, fused ``point_cloud (G, N, 6)`` and ``particles`` (list of ``(P, 3)``)."""
-    raw = _raw(env)
+    raw = unwrapped_env(env)
     names = raw.split_goal_names(split)
     if not names:
         raise ValueError(f"goal split {split!r} of this task has no goals")
@@ -68,7 +63,7 @@ def goal_set(env, split: str) -> dict:
 
 def true_costs(env, heldout: TensorDict, goals: dict) -> np.ndarray:
     """``(B, T, G)`` the task's cost of every held-out next state against every goal."""
-    raw = _raw(env)
+    raw = unwrapped_env(env)
     B, T = heldout.batch_size
     out = np.empty((B, T, len(goals["names"])))
     for b in range(B):
