@@ -126,6 +126,10 @@ diagnostics:                 # per-round checks of every rung on held-out data (
   nerf_frames: 4             # held-out frames rendered for the NeRF check
   planner_episodes: 2        # closed-loop episodes on train and on test goals per round (0: off)
 
+distributed:                 # torchrun --nproc-per-node=N (README "Scaling out"): DDP over the updates; the batch
+                             # sizes above are global and must divide by N; rank 0 collects, logs and evaluates
+  timeout_s: 7200            # how long the other ranks wait for rank 0 (collection, diagnostics) before failing
+
 logger:
   backend: wandb             # wandb | csv | none
   mode: offline              # wandb mode: offline (default) | online

@@ -62,6 +62,7 @@ from deformnet_rl.checkpoint import (
     set_rng_state,
 )
 from deformnet_rl.diagnostics import pairwise_chamfer
+from deformnet_rl.distributed import DistributedContext
 from deformnet_rl.metrics import chamfer_distance
 from deformnet_rl.relabeling import GoalRelabeler
 from deformnet_rl.scoring import cost_of
@@ -81,16 +82,21 @@ def nerf_frames(sample: TensorDictBase, use_next: bool) -> TensorDictBase:
     return frames
 
 
-def update_goal_pool(relabeler: GoalRelabeler, storage, pool: int, seed: int, costs_done: dict) -> None:
+def update_goal_pool(relabeler: GoalRelabeler, storage, pool: int, seed: int, costs_done: dict,
+                     ranks: DistributedContext | None = None) -> None:
     """Pool of stored next states as relabeled goals: costs (Chamfer, metres) of every stored next state
-    against each, computed when the buffer grew; embeddings read from the storage (call after
-    ``refresh_embeddings``, which re-encodes them with the current encoder)."""
+    against each, computed when the buffer grew (by rank 0 alone under ``torchrun``, then sent to the
+    others); embeddings read from the storage (call after ``refresh_embeddings``, which re-encodes them
+    with the current encoder)."""
     n = len(storage)
     if costs_done.get("n") != n:
         g = torch.Generator().manual_seed(seed + n)
         costs_done["pool"] = torch.randperm(n, generator=g)[: min(pool, n)]
-        particles = storage[torch.arange(n)]["next", "particles"]
-        costs_done["costs"] = torch.from_numpy(pairwise_chamfer(particles, particles[costs_done["pool"]]))
+        costs = None
+        if ranks is None or ranks.is_main:
+            particles = storage[torch.arange(n)]["next", "particles"]
+            costs = pairwise_chamfer(particles, particles[costs_done["pool"]])
+        costs_done["costs"] = torch.from_numpy(ranks.broadcast(costs) if ranks is not None else costs)
         costs_done["n"] = n
     relabeler.set_pool(storage[costs_done["pool"]]["next", "embedding"], costs_done["costs"])
 
@@ -164,6 +170,16 @@ def main(cfg: DictConfig) -> dict:
     except ValueError as err:
         # SystemExit passes through hydra's error report: one line and status 1, like hydra's own errors
         raise SystemExit(f"deformnet-rl train: {err}") from None
+    try:
+        # torchrun (WORLD_SIZE > 1): DDP over the updates; rank 0 alone collects, checkpoints, logs, evaluates
+        ranks = DistributedContext.from_environment(cfg.device, timeout_s=cfg.distributed.timeout_s)
+        for key in ("representation.batch_size", "dynamics.batch_size"):
+            ranks.local_batch_size(OmegaConf.select(cfg, key), key)
+    except (ValueError, RuntimeError) as err:
+        raise SystemExit(f"deformnet-rl train: {err}") from None
+    if ranks.device != cfg.device:
+        cfg.device = ranks.device  # cuda -> cuda:<LOCAL_RANK>
+    main_rank = ranks.is_main
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.pt"
@@ -187,8 +203,10 @@ def main(cfg: DictConfig) -> dict:
     rep_optim = torch.optim.Adam(nerf_loss.parameters(), lr=cfg.representation.lr)
     dyn_lr = cfg.dynamics.ensemble.lr if cfg.dynamics.model == "ensemble" else cfg.dynamics.lr
     dyn_optim = torch.optim.Adam(world_model.parameters(), lr=dyn_lr)
-    sequences, frames = make_replay_buffer(cfg, out)
-    logger = make_logger(cfg, out)
+    # the other ranks train on their own copy of rank 0's buffer (rank_dir/buffer), re-read after each collection
+    rank_dir = out if main_rank else out / "ranks" / str(ranks.rank)
+    sequences, frames = make_replay_buffer(cfg, rank_dir, shares=ranks.world_size)
+    logger = make_logger(cfg, out) if main_rank else None
     progress = {"round": 0, "collected": 0, "next_traj_id": 0, "rep_updates": 0, "dyn_updates": 0}
 
     buffer_dir = out / "buffer"
@@ -198,13 +216,15 @@ def main(cfg: DictConfig) -> dict:
         print(f"goal relabeling off: the cost of {cfg.task.name} is {cfg.task.metrics[0]}, not a Chamfer distance "
               "between states")
     relabeler = GoalRelabeler(cfg.dynamics.relabel_fraction if relabel else 0.0,
-                              reward_scale=cfg.dynamics.reward_scale, seed=cfg.seed,
+                              reward_scale=cfg.dynamics.reward_scale, seed=cfg.seed + ranks.rank,
                               future_fraction=cfg.dynamics.future_relabel_fraction if relabel else 0.0,
                               cost_fn=chamfer_distance)
     pool_cache: dict = {}
     rungs_history: list[dict] = []
 
     def checkpoint():
+        if not main_rank:
+            return
         # The frames are already on disk (memmap in buffer/storage); dumping in place writes only the
         # metadata. The checkpoint records the length so that frames written after it are dropped on resume.
         sequences.dumps(buffer_dir)
@@ -219,7 +239,7 @@ def main(cfg: DictConfig) -> dict:
 
     periodic_checkpoint = Periodic(checkpoint, cfg.checkpoint_every)
 
-    if cfg.resume:
+    if cfg.resume and main_rank:
         for leftover in remove_stale_temporaries(ckpt_path):
             print(f"resume: removed {leftover.name}, left by a checkpoint write that was killed")
     if cfg.resume and ckpt_path.exists():
@@ -232,8 +252,9 @@ def main(cfg: DictConfig) -> dict:
         world_model.load_state_dict(state["world_model"])
         rep_optim.load_state_dict(state["rep_optim"])
         dyn_optim.load_state_dict(state["dyn_optim"])
-        sequences.loads(buffer_dir)
-        if len(sequences) != state["buffer_len"]:
+        if main_rank:
+            sequences.loads(buffer_dir)
+        if main_rank and len(sequences) != state["buffer_len"]:
             # killed between the buffer's metadata and the checkpoint: forget the frames after it
             sequences.storage._len = state["buffer_len"]
             sequences._writer._cursor = state["buffer_len"] % cfg.collect.buffer_size
@@ -242,9 +263,33 @@ def main(cfg: DictConfig) -> dict:
         peak_rss_mb.update(state["peak_rss_mb"])
         rungs_history[:] = state.get("diagnostics", [])
         set_rng_state(state["rng"])
-        print(f"resumed from {ckpt_path}: {progress}")
-    elif cfg.resume:
+        if main_rank:
+            print(f"resumed from {ckpt_path}: {progress}")
+    elif cfg.resume and main_rank:
         print(f"resume=true but no checkpoint in {out}: starting fresh")
+    if ranks.enabled:
+        torch.manual_seed(cfg.seed + 7919 * ranks.rank)  # each rank draws its own batches (rank 0 as alone)
+    rep_step = ranks.wrap(nerf_loss)  # DDP: gradients averaged over the ranks; the loss modules when alone
+    dyn_step = ranks.wrap(dynamics_loss)
+
+    def sync_buffer() -> None:
+        """Under torchrun, after rank 0 collected (and dumped the buffer with its checkpoint): the other
+        ranks wait for it, then read the buffer into their own copy; everyone takes rank 0's progress."""
+        nonlocal sequences, frames
+        if not ranks.enabled:
+            return
+        if main_rank:
+            sequences.dumps(buffer_dir)  # metadata only (the frames are on disk): what rank 0 holds now
+        ranks.barrier()
+        if not main_rank:
+            # fresh buffers: a new sampler (SliceSampler caches trajectory bounds) over a copy of rank 0's data
+            sequences, frames = make_replay_buffer(cfg, rank_dir, shares=ranks.world_size)
+            sequences.loads(buffer_dir)
+        progress.update(ranks.broadcast(dict(progress)))
+        trajectories = progress["next_traj_id"]
+        if trajectories < ranks.world_size:
+            raise SystemExit(f"deformnet-rl train: {ranks.world_size} ranks but the buffer holds {trajectories} "
+                             "trajectories; each rank samples its own share: collect at least one per rank")
 
     max_steps = cfg.env.max_steps
     emb_dim = encoder.embedding_dim
@@ -266,14 +311,15 @@ def main(cfg: DictConfig) -> dict:
 
     # -- stage 1: random trajectories ------------------------------------------------------------------
     t0 = time.perf_counter()
-    if progress["round"] == 0:
+    if progress["round"] == 0 and main_rank:
         collect(env, None, cfg.collect.random_trajectories, cfg.collect.random_steps or max_steps, sequences,
                 emb_dim, progress, "collect (random)", periodic_checkpoint, augment, parallel())
+    sync_buffer()
     mark("collect_random", t0)
 
     # -- held-out data for the diagnostics: random trajectories never stored, and the goals of both splits
     heldout = goals = goal_costs = test_env = None
-    if cfg.diagnostics.enabled:
+    if cfg.diagnostics.enabled and main_rank:
         t0 = time.perf_counter()
         heldout_path = out / "heldout.pt"
         if heldout_path.exists():
@@ -301,11 +347,13 @@ def main(cfg: DictConfig) -> dict:
         target_collected = cfg.collect.random_trajectories + round_ * cfg.collect.trajectories_per_round
         if round_ > 0 and progress["collected"] < target_collected:
             t0 = time.perf_counter()
-            policy = make_policy(cfg, encoder.eval(), world_model.eval(), env)
-            stateful = hasattr(policy, "make_tensordict_primer")  # the RSSM's latent rides in the env
-            mpc_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if stateful else env
-            collect(mpc_env, policy, target_collected, max_steps, sequences, emb_dim, progress,
-                    f"collect (round {round_}, {cfg.planner})", periodic_checkpoint, augment, parallel(policy))
+            if main_rank:
+                policy = make_policy(cfg, encoder.eval(), world_model.eval(), env)
+                stateful = hasattr(policy, "make_tensordict_primer")  # the RSSM's latent rides in the env
+                mpc_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if stateful else env
+                collect(mpc_env, policy, target_collected, max_steps, sequences, emb_dim, progress,
+                        f"collect (round {round_}, {cfg.planner})", periodic_checkpoint, augment, parallel(policy))
+            sync_buffer()
             mark("collect_mpc", t0)
 
         # -- stage 2 + 3, in blocks of `train_block` updates (checkpoint checks between blocks).
@@ -317,13 +365,13 @@ def main(cfg: DictConfig) -> dict:
         block = cfg.train_block
         encoder.train(), renderer.train(), world_model.train()
         bar = tqdm(total=rep_target + dyn_target, initial=progress["rep_updates"] + progress["dyn_updates"],
-                   desc=f"train (round {round_})", unit="update")
+                   desc=f"train (round {round_})", unit="update", disable=not main_rank)
         refreshed_for = None  # (encoder updates, buffer length) the stored embeddings were computed at
         while progress["rep_updates"] < rep_target or progress["dyn_updates"] < dyn_target:
             t0 = time.perf_counter()
             n_rep = min(block, rep_target - progress["rep_updates"])
             for _ in range(n_rep):
-                losses = nerf_loss(nerf_frames(frames.sample(), cfg.representation.train_on_next))
+                losses = rep_step(nerf_frames(frames.sample(), cfg.representation.train_on_next))
                 rep_optim.zero_grad()
                 sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
                 rep_optim.step()
@@ -343,13 +391,14 @@ def main(cfg: DictConfig) -> dict:
                 # only when the encoder or the buffer changed
                 refresh_embeddings(sequences, encoder)
                 if relabeler.fraction > 0:
-                    update_goal_pool(relabeler, sequences.storage, cfg.dynamics.relabel_goals, cfg.seed, pool_cache)
+                    update_goal_pool(relabeler, sequences.storage, cfg.dynamics.relabel_goals, cfg.seed, pool_cache,
+                                     ranks)
                 refreshed_for = (progress["rep_updates"], len(sequences))
             for _ in range(n_dyn):
-                batch = sequences.sample().reshape(cfg.dynamics.batch_size, cfg.dynamics.sequence_length)
+                batch = sequences.sample().reshape(-1, cfg.dynamics.sequence_length)  # this rank's share
                 batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg.dynamics.reward_scale)
                 batch = relabeler(batch)
-                losses = dynamics_loss(batch)
+                losses = dyn_step(batch)
                 total = sum(v for k, v in losses.items() if k.startswith("loss_"))
                 dyn_optim.zero_grad()
                 total.backward()
@@ -368,6 +417,10 @@ def main(cfg: DictConfig) -> dict:
                 periodic_checkpoint()
         periodic_checkpoint.force()  # the end of the round's training, once
         bar.close()
+        ranks.check_in_sync(encoder, renderer, world_model, what="models")  # DDP kept them equal
+        if not main_rank:
+            progress["round"] = round_ + 1
+            continue
         save_model_figures(out / f"model_round{round_}.png", encoder, renderer, world_model, sequences.storage,
                            max_steps, logger=logger, step=progress["rep_updates"])
         if cfg.diagnostics.enabled and len(rungs_history) <= round_:
@@ -384,6 +437,9 @@ def main(cfg: DictConfig) -> dict:
         progress["round"] = round_ + 1
         periodic_checkpoint.force()
 
+    if not main_rank:  # rank 0 evaluates and writes the results
+        ranks.close()
+        return {}
     # -- stage 4: closed-loop evaluation on the held-out goals ------------------------------------------
     t0 = time.perf_counter()
     if test_env is None:
@@ -400,6 +456,7 @@ def main(cfg: DictConfig) -> dict:
     print(f"results: {out / 'metrics.json'}, {out / 'metrics.md'}")
     if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "finish"):
         logger.experiment.finish()
+    ranks.close()
     return results
 
 

@@ -150,6 +150,9 @@ def validate_config(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
             raise ValueError(f"{key}: expected a number >= 0, got {value!r}")
+    timeout = cfg.distributed.timeout_s
+    if not isinstance(timeout, (int, float)) or isinstance(timeout, bool) or not timeout > 0:
+        raise ValueError(f"distributed.timeout_s: expected a positive number of seconds, got {timeout!r}")
     init_std = cfg.planning.init_std
     if not isinstance(init_std, (int, float)) or isinstance(init_std, bool) or not init_std > 0:
         raise ValueError(f"planning.init_std: expected a positive fraction of the action half-range, got {init_std!r}")
@@ -405,11 +408,13 @@ def make_worker_env(cfg: DictConfig, primer=None):
 
 
 # ---------------------------------------------------------------------------------------------- data
-def make_replay_buffer(cfg: DictConfig, output_dir: Path) -> tuple[TensorDictReplayBuffer, TensorDictReplayBuffer]:
+def make_replay_buffer(cfg: DictConfig, output_dir: Path, shares: int = 1
+                       ) -> tuple[TensorDictReplayBuffer, TensorDictReplayBuffer]:
     """Two views of one on-disk ``LazyMemmapStorage``: sequences for the RSSM, frames for the NeRF.
 
     The frames live in ``output_dir/buffer/storage`` and survive a crash; ``buffer.dumps(output_dir /
-    "buffer")`` then only writes metadata (the data is already there).
+    "buffer")`` then only writes metadata (the data is already there). ``shares``: the number of ranks the
+    configured (global) batch sizes divide among; each buffer samples one rank's share.
     """
     scratch = output_dir / "buffer" / "storage"
     storage = LazyMemmapStorage(cfg.collect.buffer_size, scratch_dir=scratch, existsok=True)
@@ -420,10 +425,10 @@ def make_replay_buffer(cfg: DictConfig, output_dir: Path) -> tuple[TensorDictRep
         # (the sampler clears its cache whenever the buffer is extended)
         sampler=SliceSampler(slice_len=d.sequence_length, traj_key=("collector", "traj_ids"),
                              strict_length=True, cache_values=True),
-        batch_size=d.batch_size * d.sequence_length,
+        batch_size=d.batch_size // shares * d.sequence_length,
     )
     frames = TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(),
-                                    batch_size=cfg.representation.batch_size)
+                                    batch_size=cfg.representation.batch_size // shares)
     return sequences, frames
 
 
