@@ -8,7 +8,7 @@ PY := $(VENV)/bin/python
 PIP := $(VENV)/bin/pip
 # torch first and pinned: an unpinned torch pulls a multi-GB CUDA build on a CPU machine.
 TORCH_SPEC ?= torch==2.13.0
-EXTRAS ?= dev,genesis
+EXTRAS ?= dev,genesis,ray
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libglu1-mesa libosmesa6 libusb-1.0-0
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 PYTEST_ARGS ?=

@@ -7,9 +7,9 @@ global batch and the gradients are averaged before the optimizer step: the param
 rank and equal those of one process stepping on the whole batch (``tests/test_distributed.py``). Without
 ``torchrun`` the context is a single process and every method is a no-op, so the same loop runs either way.
 
-    torchrun --standalone --nproc-per-node=2 -m deformnet_recipes.cli train task=synthetic_poke
+    torchrun --standalone --nproc-per-node=2 your_training_script.py
 
-The recipe lets rank 0 alone collect, checkpoint, log, evaluate and write results; the other ranks read
+(the recipe's command is in the README, "Scaling out"). The recipe lets rank 0 alone collect, checkpoint, log, evaluate and write results; the other ranks read
 the buffer rank 0 wrote (:meth:`~DistributedContext.barrier` between the two) and only train.
 """
 from __future__ import annotations
@@ -61,7 +61,7 @@ class DistributedContext:
         missing = [k for k in ("RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT") if k not in os.environ]
         if missing:
             raise RuntimeError(f"WORLD_SIZE={world} but {missing} are not set: start the ranks with torchrun "
-                               "(torchrun --standalone --nproc-per-node=N -m deformnet_recipes.cli train ...)")
+                               "(torchrun --standalone --nproc-per-node=N ...)")
         rank, local_rank = int(os.environ["RANK"]), int(os.environ["LOCAL_RANK"])
         cuda = torch.device(device).type == "cuda"
         if cuda:

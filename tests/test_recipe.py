@@ -9,6 +9,7 @@ import time
 import pytest
 import torch
 from hydra import compose, initialize_config_module
+from torchrl.envs import Transform
 
 from deformnet_recipes.deformnet import deformnet
 from deformnet_rl.checkpoint import load_checkpoint
@@ -256,3 +257,68 @@ def test_compare_methods_refuses_methods_that_started_an_episode_from_different_
     with pytest.raises(RuntimeError, match="episode 1: start_soft_iou is 0.01 for A but 0.02 for B"):
         check_same_start_states({"A": {"episodes": episodes}, "B": {"episodes": moved}})
     assert noop_episodes(episodes)[0]["chamfer_distance"] == 0.01 and noop_episodes(episodes)[0]["steps"] == 0
+
+
+def test_ray_backend_collects_on_a_local_ray_instance(tmp_path):
+    """collect.backend=ray: TorchRL's RayCollector with 2 workers on a local Ray instance, random and MPC
+    trajectories, the same bookkeeping as the local backend (every trajectory once, ids 0..n-1)."""
+    pytest.importorskip("ray", reason="pip install -e '.[ray]' (make setup installs it)")
+    import ray
+    from tensordict import TensorDict
+
+    cfg = _cfg(tmp_path, ["collect.backend=ray", "collect.workers=2", "collect.random_trajectories=3",
+                          "collect.trajectories_per_round=2", "collect.ray.memory_gb=0.5", "evaluation.episodes=1",
+                          "evaluation.compare_random=false", "evaluation.compare_oracle=false",
+                          "diagnostics.enabled=false"])
+    try:
+        deformnet.main(cfg)
+    finally:
+        ray.shutdown()
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    steps = cfg.env.max_steps
+    assert state["progress"]["collected"] == 5 and state["buffer_len"] == 5 * steps
+    stored = TensorDict.load_memmap(tmp_path / "buffer" / "storage")[: 5 * steps]
+    ids = stored["collector", "traj_ids"].reshape(5, steps)
+    assert (ids == ids[:, :1]).all() and ids[:, 0].tolist() == list(range(5))
+    first = stored["action"].reshape(5, steps, -1)[:, 0]
+    assert torch.cdist(first, first).add(torch.eye(5)).min() > 1e-4  # the workers drew different trajectories
+
+
+class _DieAtStep(Transform):
+    """Kills the worker process at its ``n``-th step (a crashed simulator, an OOM kill)."""
+
+    def __init__(self, n: int):
+        super().__init__()
+        self.n, self.steps = n, 0
+
+    def _step(self, tensordict, next_tensordict):
+        self.steps += 1
+        if self.steps == self.n:
+            os._exit(3)
+        return next_tensordict
+
+
+def _dying_worker_env(cfg, n):
+    from deformnet_recipes.deformnet.deformnet_utils import make_worker_env
+
+    env = make_worker_env(cfg)
+    env.append_transform(_DieAtStep(n))
+    return env
+
+
+def test_a_worker_that_dies_mid_collection_is_an_error_and_what_was_stored_is_checkpointed(tmp_path):
+    import functools
+
+    from deformnet_recipes.deformnet.deformnet import CollectionError, Periodic, collect
+    from deformnet_recipes.deformnet.deformnet_utils import make_replay_buffer
+
+    cfg = _cfg(tmp_path, ["collect.workers=2"])
+    sequences, _ = make_replay_buffer(cfg, tmp_path)
+    progress = {"collected": 0, "next_traj_id": 0}
+    saves = []
+    steps = cfg.env.max_steps
+    with pytest.raises(CollectionError, match=r"a collection worker failed \(.*exit code 3.*resume=true"):
+        collect(None, None, 8, steps, sequences, 16, progress, "collect", Periodic(lambda: saves.append(1), 1e9),
+                parallel=(2, functools.partial(_dying_worker_env, cfg, 2 * steps + 1), None, 0, cfg))
+    assert saves, "nothing was checkpointed before the error"
+    assert 0 < progress["collected"] < 8 and len(sequences) == progress["collected"] * steps  # whole trajectories

@@ -61,6 +61,10 @@ def test_added_key_is_rejected_by_validation():
         ("collect.random_steps=9", r"collect.random_steps: expected null or an integer in \[1, env.max_steps=5\]"),
         ("collect.random_steps=0", "collect.random_steps: expected null or an integer"),
         ("collect.workers=0", "collect.workers: expected a positive integer"),
+        ("collect.backend=slurm", "collect.backend: expected one of"),
+        ("collect.ray.num_cpus=0", "collect.ray.num_cpus: expected a positive number"),
+        ("collect.ray.address=nowhere", "collect.ray.address: expected null, 'auto' or 'host:port'"),
+        ("distributed.timeout_s=0", "distributed.timeout_s: expected a positive number of seconds"),
         ("collect.random_steps=3", r"dynamics.sequence_length \(4\) must not exceed collect.random_steps \(3\)"),
     ],
 )
@@ -85,3 +89,18 @@ def test_training_order_defaults_and_bad_value():
     assert _compose(["task=synthetic_poke"]).train_order == "sequential"
     with pytest.raises(ValueError, match="train_order: expected one of"):
         validate_config(_compose(["train_order=random"]))
+
+
+def test_a_ray_address_that_does_not_answer_stops_before_any_work(tmp_path):
+    pytest.importorskip("ray", reason="pip install -e '.[ray]' (make setup installs it)")
+    import socket
+
+    from deformnet_recipes.deformnet.deformnet_utils import check_ray_backend
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg = _compose(["collect.backend=ray", f"collect.ray.address=127.0.0.1:{port}", f"output_dir={tmp_path}"])
+    with pytest.raises(ValueError, match=rf"collect.ray.address='127.0.0.1:{port}': nothing answers there.*ray start --head"):
+        check_ray_backend(cfg)
+    assert not list(tmp_path.iterdir())

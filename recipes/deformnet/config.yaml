@@ -49,6 +49,13 @@ collect:
   trajectories_per_round: 2
   buffer_size: 2000          # frames kept on disk (LazyMemmapStorage)
   workers: 1                 # environment processes (TorchRL's multi-process Collector); each builds its own scene
+  backend: local             # local: those processes on this machine | ray: TorchRL's RayCollector, on a Ray
+                             # cluster or a local Ray instance (README "Scaling out"; pip install '.[ray]')
+  ray:                       # collect.backend=ray only
+    address: null            # a running cluster ("host:6379", as `ray start --head` prints, or "auto"); null:
+                             # start a local Ray instance with one CPU per worker
+    num_cpus: 1              # CPUs Ray reserves for each worker (its remote actor)
+    memory_gb: 2.0           # memory Ray reserves for each worker
 
 representation:
   deformation_dim: 64

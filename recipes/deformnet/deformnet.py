@@ -23,10 +23,12 @@ from tqdm.auto import tqdm
 
 from deformnet_recipes.deformnet.deformnet_utils import (
     UNSTORED_KEYS,
+    check_ray_backend,
     log_scalars,
     make_env,
     make_logger,
     make_losses,
+    make_parallel_collector,
     make_policy,
     make_replay_buffer,
     make_representation,
@@ -120,14 +122,18 @@ class Periodic:
         self.last = time.perf_counter()
 
 
+class CollectionError(RuntimeError):
+    """A collection worker died; what was stored before it is checkpointed (``resume=true`` goes on)."""
+
+
 def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: int, progress: dict, desc: str,
             checkpoint: Periodic, augment=None, parallel: tuple | None = None) -> None:
     """Collect ``episodes`` trajectories with a TorchRL ``Collector`` into ``buffer`` (one per batch),
     checkpointing as often as ``checkpoint`` allows and once at the end. ``augment`` (optional) maps a
     trajectory to extra copies (``collect.rotation_augmentation``), stored after it as trajectories of
-    their own. ``parallel = (workers, create_env_fn, policy_factory, seed)`` collects with ``workers``
-    processes (TorchRL's multi-process collector, one trajectory per worker per batch, seeds from ``seed``);
-    ``policy_factory`` is ``None`` for random actions."""
+    their own. ``parallel = (workers, create_env_fn, policy_factory, seed, cfg)`` collects with ``workers``
+    workers (``make_parallel_collector``: TorchRL's multi-process collector or its RayCollector, one
+    trajectory per worker per batch, seeds from ``seed``); ``policy_factory`` is ``None`` for random actions."""
     done_before = progress["collected"]
     remaining = episodes - done_before
     if remaining <= 0:
@@ -136,12 +142,27 @@ def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: i
         collector = Collector(env, policy, frames_per_batch=max_steps, total_frames=remaining * max_steps,
                               split_trajs=False, reset_at_each_iter=True)
     else:
-        workers, create_env_fn, policy_factory, seed = parallel
+        workers, create_env_fn, policy_factory, seed, cfg = parallel
         batches = math.ceil(remaining / workers)
-        collector = Collector(create_env_fn, policy_factory=policy_factory, num_collectors=workers, sync=True,
-                              frames_per_batch=workers * max_steps, total_frames=batches * workers * max_steps,
-                              split_trajs=False, reset_at_each_iter=True)
+        collector = make_parallel_collector(cfg, workers, create_env_fn, policy_factory, workers * max_steps,
+                                            batches * workers * max_steps)
         collector.set_seed(seed)
+    try:
+        _store_batches(collector, episodes, done_before, desc, buffer, embedding_dim, progress, checkpoint, augment)
+    except RuntimeError as err:
+        if parallel is None:
+            raise
+        # a worker died (TorchRL: "At least one process failed ..."): keep what is stored, say how to go on
+        checkpoint.force()
+        raise CollectionError(f"{desc}: a collection worker failed ({err}). The {progress['collected']} complete "
+                           "trajectories stored before it are checkpointed; rerun with resume=true to collect "
+                           "the rest") from err
+    finally:
+        collector.shutdown()
+    checkpoint.force()
+
+
+def _store_batches(collector, episodes, done_before, desc, buffer, embedding_dim, progress, checkpoint, augment):
     with tqdm(total=episodes, initial=done_before, desc=desc, unit="traj") as bar:
         for batch in collector:
             batch = batch.exclude(*UNSTORED_KEYS).cpu()
@@ -159,14 +180,13 @@ def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: i
                 progress["collected"] += 1
                 bar.update(1)
             checkpoint()
-    collector.shutdown()
-    checkpoint.force()
 
 
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
     try:
         validate_config(cfg)
+        check_ray_backend(cfg)
     except ValueError as err:
         # SystemExit passes through hydra's error report: one line and status 1, like hydra's own errors
         raise SystemExit(f"deformnet-rl train: {err}") from None
@@ -295,11 +315,11 @@ def main(cfg: DictConfig) -> dict:
     emb_dim = encoder.embedding_dim
 
     def parallel(policy=None):
-        """``collect``'s multi-process setting for ``collect.workers > 1`` (``None``: this process): each
-        worker rebuilds ``policy`` from its current weights (``None``: random actions). Worker seeds follow
-        the run's seed and how many trajectories are already stored, so a resumed run draws what an
-        uninterrupted one would have drawn next, never a repeat."""
-        if cfg.collect.workers == 1:
+        """``collect``'s worker setting for ``collect.workers > 1`` or ``collect.backend=ray`` (``None``: this
+        process): each worker rebuilds ``policy`` from its current weights (``None``: random actions). Worker
+        seeds follow the run's seed and how many trajectories are already stored, so a resumed run draws what
+        an uninterrupted one would have drawn next, never a repeat."""
+        if cfg.collect.workers == 1 and cfg.collect.backend == "local":
             return None
         factory = primer = None
         if policy is not None:
@@ -307,13 +327,16 @@ def main(cfg: DictConfig) -> dict:
             factory = functools.partial(make_worker_policy, cfg, env.action_spec.clone(), *weights)
             primer = policy.make_tensordict_primer() if hasattr(policy, "make_tensordict_primer") else None
         env_fn = functools.partial(make_worker_env, cfg, primer)
-        return cfg.collect.workers, env_fn, factory, cfg.seed + 1_000_003 * (1 + progress["collected"])
+        return cfg.collect.workers, env_fn, factory, cfg.seed + 1_000_003 * (1 + progress["collected"]), cfg
 
     # -- stage 1: random trajectories ------------------------------------------------------------------
     t0 = time.perf_counter()
     if progress["round"] == 0 and main_rank:
-        collect(env, None, cfg.collect.random_trajectories, cfg.collect.random_steps or max_steps, sequences,
-                emb_dim, progress, "collect (random)", periodic_checkpoint, augment, parallel())
+        try:
+            collect(env, None, cfg.collect.random_trajectories, cfg.collect.random_steps or max_steps, sequences,
+                    emb_dim, progress, "collect (random)", periodic_checkpoint, augment, parallel())
+        except CollectionError as err:
+            raise SystemExit(f"deformnet-rl train: {err}") from None
     sync_buffer()
     mark("collect_random", t0)
 
@@ -351,8 +374,12 @@ def main(cfg: DictConfig) -> dict:
                 policy = make_policy(cfg, encoder.eval(), world_model.eval(), env)
                 stateful = hasattr(policy, "make_tensordict_primer")  # the RSSM's latent rides in the env
                 mpc_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if stateful else env
-                collect(mpc_env, policy, target_collected, max_steps, sequences, emb_dim, progress,
-                        f"collect (round {round_}, {cfg.planner})", periodic_checkpoint, augment, parallel(policy))
+                try:
+                    collect(mpc_env, policy, target_collected, max_steps, sequences, emb_dim, progress,
+                            f"collect (round {round_}, {cfg.planner})", periodic_checkpoint, augment,
+                            parallel(policy))
+                except CollectionError as err:
+                    raise SystemExit(f"deformnet-rl train: {err}") from None
             sync_buffer()
             mark("collect_mpc", t0)
 

@@ -7,12 +7,14 @@ from __future__ import annotations
 
 import json
 import math
+import socket
 from pathlib import Path
 
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
+from torchrl.collectors import Collector
 from torchrl.data import Categorical, Composite, LazyMemmapStorage, TensorDictReplayBuffer, Unbounded
 from torchrl.data.replay_buffers.samplers import RandomSampler, SliceSampler
 from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv
@@ -131,6 +133,7 @@ def validate_config(cfg: DictConfig) -> None:
         "dynamics.embedding_latents": ("deformation", "both"),
         "dynamics.model": ("rssm", "ensemble"),
         "train_order": ("interleaved", "sequential"),
+        "collect.backend": ("local", "ray"),
     }
     for key, allowed in choices.items():
         value = OmegaConf.select(cfg, key)
@@ -150,6 +153,13 @@ def validate_config(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
             raise ValueError(f"{key}: expected a number >= 0, got {value!r}")
+    for key in ("collect.ray.num_cpus", "collect.ray.memory_gb"):
+        value = OmegaConf.select(cfg, key)
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
+            raise ValueError(f"{key}: expected a positive number, got {value!r}")
+    address = cfg.collect.ray.address
+    if address is not None and not (address == "auto" or _host_port(address) is not None):
+        raise ValueError(f"collect.ray.address: expected null, 'auto' or 'host:port', got {address!r}")
     timeout = cfg.distributed.timeout_s
     if not isinstance(timeout, (int, float)) or isinstance(timeout, bool) or not timeout > 0:
         raise ValueError(f"distributed.timeout_s: expected a positive number of seconds, got {timeout!r}")
@@ -398,6 +408,52 @@ def make_worker_policy(cfg: DictConfig, action_spec, encoder_state: dict, world_
     world_model = make_world_model(cfg, encoder, env)
     world_model.load_state_dict(world_model_state)
     return make_policy(cfg, encoder.eval(), world_model.eval(), env)
+
+
+def _host_port(address: str) -> tuple[str, int] | None:
+    host, _, port = str(address).removeprefix("ray://").rpartition(":")
+    return (host, int(port)) if host and port.isdigit() else None
+
+
+def check_ray_backend(cfg: DictConfig) -> None:
+    """``collect.backend=ray``: ray importable and, for ``collect.ray.address=host:port``, something
+    listening there, before any work (a cluster that does not answer would otherwise stall ``ray.init``)."""
+    if cfg.collect.backend != "ray":
+        return
+    try:
+        import ray  # noqa: F401
+    except ImportError as err:
+        raise ValueError(f"collect.backend=ray needs ray ({err}): pip install -e '.[ray]' (or pip install ray)") from None
+    target = _host_port(cfg.collect.ray.address) if cfg.collect.ray.address not in (None, "auto") else None
+    if target is not None:
+        try:
+            socket.create_connection(target, timeout=5.0).close()
+        except OSError as err:
+            raise ValueError(f"collect.ray.address={cfg.collect.ray.address!r}: nothing answers there ({err}); start "
+                             "the head with `ray start --head` on that machine, or set it to null for a local "
+                             "Ray instance") from None
+
+
+def make_parallel_collector(cfg: DictConfig, workers: int, create_env_fn, policy_factory, frames_per_batch: int,
+                            total_frames: int):
+    """The collector of ``collect.workers`` workers: TorchRL's multi-process ``Collector``
+    (``collect.backend=local``) or its ``RayCollector`` (``ray``), each worker with its own env built by
+    ``create_env_fn`` and its own policy from ``policy_factory`` (``None``: random actions); batches of
+    ``frames_per_batch`` frames in all, stacked ``(workers, frames_per_batch // workers)``."""
+    common = dict(frames_per_batch=frames_per_batch, total_frames=total_frames, split_trajs=False,
+                  reset_at_each_iter=True)
+    if cfg.collect.backend == "local":
+        return Collector(create_env_fn, policy_factory=policy_factory, num_collectors=workers, sync=True, **common)
+    from torchrl.collectors.distributed import RayCollector
+
+    r = cfg.collect.ray
+    init = ({"address": r.address} if r.address is not None else
+            {"num_cpus": max(1, math.ceil(workers * r.num_cpus)), "include_dashboard": False})
+    return RayCollector(
+        [create_env_fn] * workers, policy_factory=policy_factory, sync=True, ray_init_config=init,
+        remote_configs={"num_cpus": r.num_cpus, "num_gpus": 0, "memory": int(r.memory_gb * 1024 ** 3)},
+        collector_kwargs={"reset_at_each_iter": True, "split_trajs": False},
+        frames_per_batch=frames_per_batch, total_frames=total_frames)
 
 
 def make_worker_env(cfg: DictConfig, primer=None):
