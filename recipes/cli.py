@@ -2,6 +2,7 @@
 
     deformnet-rl train task=pinch preset=cpu [key=value ...]
     deformnet-rl train method=nerf_dy task=pinch preset=cpu [key=value ...]
+    deformnet-rl train method=ppo task=pinch preset=cpu [key=value ...]
     deformnet-rl evaluate checkpoint=results/<run>/checkpoint.pt [evaluation.episodes=10 ...]
     deformnet-rl table tasks=[synthetic_poke] methods=[deformnet,nerf_dy] seeds=[0,1,2] preset=cpu output_dir=DIR
 
@@ -22,7 +23,7 @@ USAGE = __doc__
 # Errors that mean "the command line or a file it names is wrong": printed as one line, exit status 2.
 # Anything else is a bug and keeps its traceback.
 _USER_ERRORS = (ValueError, FileNotFoundError)
-METHODS = ("deformnet", "nerf_dy")  # method=<name> of `train`: a recipe package under deformnet_recipes
+METHODS = ("deformnet", "nerf_dy", "ppo")  # method=<name> of `train`: a recipe package under deformnet_recipes
 
 
 def _fail(command: str, err: BaseException) -> int:
@@ -74,14 +75,9 @@ def main(argv: list[str] | None = None) -> int:
             return _fail("train", problem)
         sys.argv = [sys.argv[0], *rest]
         # hydra's own errors and the recipe's config errors exit with one line
-        if method == "nerf_dy":
-            from deformnet_recipes.nerf_dy import nerf_dy
+        import importlib
 
-            nerf_dy.main()
-        else:
-            from deformnet_recipes.deformnet import deformnet
-
-            deformnet.main()
+        importlib.import_module(f"deformnet_recipes.{method}.{method}").main()
         return 0
     if command == "evaluate":
         from deformnet_recipes.deformnet.evaluation import evaluate_checkpoint

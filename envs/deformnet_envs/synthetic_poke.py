@@ -91,7 +91,7 @@ class SyntheticPokeEnv(gym.Env):
         num_views: cameras on a ring around the slab.
         resolution: square image side, pixels.
         randomize_lighting: draw the light direction, color and intensity at every reset.
-        goal_split: ``"train"``, ``"test"`` or ``"all"``.
+        goal_split: ``"train"``, ``"test"``, ``"all"`` or one goal by its name.
         max_steps: pokes before truncation.
         success_threshold: success when CD < this (metres).
         preset, device: accepted for interface parity with the simulated tasks; ``device`` must be cpu.
@@ -118,9 +118,10 @@ class SyntheticPokeEnv(gym.Env):
             raise ValueError(f"expected num_views >= 1, resolution >= 4, max_steps >= 1; got {num_views}, "
                              f"{resolution}, {max_steps}")
         splits = {"all": tuple(_GOALS), "test": _TEST_GOALS,
-                  "train": tuple(g for g in _GOALS if g not in _TEST_GOALS)}
+                  "train": tuple(g for g in _GOALS if g not in _TEST_GOALS), **{g: (g,) for g in _GOALS}}
         if goal_split not in splits:
-            raise ValueError(f"goal_split: expected 'train', 'test' or 'all', got {goal_split!r}")
+            raise ValueError(f"goal_split: expected 'train', 'test', 'all' or one of the goals {list(_GOALS)}, "
+                             f"got {goal_split!r}")
         self._splits = splits
         self._goal_names = splits[goal_split]
         self.randomize_lighting = bool(randomize_lighting)

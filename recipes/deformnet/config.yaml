@@ -133,6 +133,25 @@ diagnostics:                 # per-round checks of every rung on held-out data (
   nerf_frames: 4             # held-out frames rendered for the NeRF check
   planner_episodes: 2        # closed-loop episodes on train and on test goals per round (0: off)
 
+ppo:                         # method=ppo only (recipes/ppo): the PPO baseline, Stable-Baselines3's defaults
+  total_frames: null         # env steps (null: DeformNet's data on this config, random + MPC trajectories)
+  fixed_goal: null           # a train goal's name: train on that goal only (the paper's setting); null: all
+  frames_per_batch: 2048     # SB3 n_steps (cut to the budget, whole episodes)
+  minibatch_size: 64         # SB3 batch_size
+  epochs: 10                 # SB3 n_epochs
+  lr: 3.0e-4
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_epsilon: 0.2
+  entropy_coeff: 0.0         # SB3 ent_coef (TorchRL's ClipPPOLoss default: 0.01)
+  critic_coeff: 0.5          # SB3 vf_coef (TorchRL: 1.0)
+  loss_critic_type: l2       # SB3's MSE (TorchRL: smooth_l1)
+  normalize_advantage: true  # SB3 normalises per minibatch (TorchRL: off)
+  max_grad_norm: 0.5
+  reward_scale: 100.0        # rewards (-cost, metres) x this, as dynamics.reward_scale
+  embedding_dim: 64          # PointNet embedding of each cloud (current, goal)
+  hidden_dim: 256            # MLP widths of the actor and the critic heads
+
 distributed:                 # torchrun --nproc-per-node=N (README "Scaling out"): DDP over the updates; the batch
                              # sizes above are global and must divide by N; rank 0 collects, logs and evaluates
   timeout_s: 7200            # how long the other ranks wait for rank 0 (collection, diagnostics) before failing

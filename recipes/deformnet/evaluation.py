@@ -16,7 +16,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
 )
 from deformnet_rl.scoring import cost_of, cost_reduction, results_table, summarise
 
-__all__ = ["check_same_start_states", "compare_methods", "evaluate_checkpoint", "evaluate_policy", "noop_episodes",
+__all__ = ["check_same_start_states", "compare_methods", "compare_policies", "evaluate_checkpoint", "evaluate_policy", "noop_episodes",
            "save_episode_strip", "save_model_figures"]
 
 
@@ -80,23 +80,33 @@ def check_same_start_states(results: dict, *, atol: float = 1e-6) -> None:
 
 
 def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: Path | None = None, logger=None):
-    """Evaluate the configured planner (as ``label``) and, if ``evaluation.compare_random``, a random policy
-    on the same goals and seeds, against the No-op baseline (each episode's start state).
+    """Evaluate the configured planner over ``encoder`` and ``world_model`` (as ``label``) with
+    :func:`compare_policies`."""
+    return compare_policies(cfg, env, {label: make_policy(cfg, encoder, world_model, env)}, strips_dir=strips_dir,
+                            logger=logger)
+
+
+def compare_policies(cfg, env, policies: dict, *, strips_dir: Path | None = None, logger=None):
+    """Evaluate ``policies`` (name -> TorchRL policy; the first is the method the table is about) and, if
+    ``evaluation.compare_random``, a random policy (and the simulator oracle where the task has one and
+    ``evaluation.compare_oracle``) on the same goals and seeds, against the No-op baseline (each episode's
+    start state). Every recipe scores through this function, so every table has the same rows and units.
 
     Every method's ``"reduction"`` is the fraction of the No-op cost it removes
     (:func:`deformnet_rl.scoring.cost_reduction`, cost chosen by :func:`deformnet_rl.scoring.cost_of`).
 
     Returns:
-        ``(results, table)``: per method (``label``, ``"No-op"``, ``"Random"``, in this order) its summary,
-        episodes and reduction, and one Markdown table of all rows
+        ``(results, table)``: per method (the first policy, ``"No-op"``, the other policies, ``"Random"``, in
+        this order) its summary, episodes and reduction, and one Markdown table of all rows
         (:func:`deformnet_rl.scoring.results_table`). With ``strips_dir`` and ``evaluation.video``, each
         evaluated method's first episode is saved as PNG + GIF.
 
     Raises:
         RuntimeError: two methods started an episode of the same seed from different states.
     """
-    methods = {label: make_policy(cfg, encoder, world_model, env)}
-    if cfg.evaluation.compare_random and cfg.planner != "random":
+    methods = dict(policies)
+    label = next(iter(methods))
+    if cfg.evaluation.compare_random and "Random" not in methods and cfg.planner != "random":
         methods["Random"] = None
     if cfg.evaluation.compare_oracle and cfg.planner != "sim_oracle":
         oracle = make_oracle_policy(cfg, env, required=False)

@@ -144,15 +144,17 @@ class DeformableTask(abc.ABC):
         return tuple(self.goal_scripts())
 
     def split(self, which: str) -> tuple[str, ...]:
-        """Goal names of split ``"train"``, ``"test"`` or ``"all"``."""
+        """Goal names of split ``"train"``, ``"test"`` or ``"all"``, or one goal by its name."""
         names = self.goal_names
+        if which in names:
+            return (which,)
         if which == "all":
             return names
         if which == "test":
             return tuple(n for n in names if n in self.test_goals)
         if which == "train":
             return tuple(n for n in names if n not in self.test_goals)
-        raise ValueError(f"goal_split: expected 'train', 'test' or 'all', got {which!r}")
+        raise ValueError(f"goal_split: expected 'train', 'test', 'all' or one of the goals {list(names)}, got {which!r}")
 
 
 def declares_rotation_symmetry(task_cls: type) -> bool:

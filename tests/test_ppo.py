@@ -1,0 +1,52 @@
+"""The PPO baseline recipe on SyntheticPoke: every stage, DeformNet's budget, resume, one fixed goal, bad input."""
+import json
+
+import pytest
+from hydra import compose, initialize_config_module
+from test_recipe import TINY
+
+from deformnet_recipes.ppo import ppo
+from deformnet_rl.checkpoint import load_checkpoint
+
+PPO_TINY = [*TINY, "collect.rounds=0", "ppo.frames_per_batch=6", "ppo.minibatch_size=4", "ppo.epochs=2",
+            "ppo.embedding_dim=16", "ppo.hidden_dim=32", "evaluation.video=false"]
+
+
+def _cfg(tmp_path, extra=()):
+    with initialize_config_module(config_module="deformnet_recipes.ppo", version_base="1.3"):
+        return compose(config_name="ppo", overrides=[*PPO_TINY, f"output_dir={tmp_path}", *extra])
+
+
+def test_ppo_trains_on_deformnets_budget_and_is_scored_beside_no_op_and_random(tmp_path):
+    cfg = _cfg(tmp_path, ["collect.random_trajectories=4", "collect.rounds=1", "collect.trajectories_per_round=2"])
+    assert ppo.ppo_budget(cfg) == (4 + 1 * 2) * cfg.env.max_steps  # DeformNet's random + MPC trajectories
+    results = ppo.main(cfg)
+    assert list(results) == ["PPO", "No-op", "Random"]
+    payload = json.loads((tmp_path / "metrics.json").read_text())
+    assert payload["stages"]["ppo"]["frames"] == 18 and payload["stages"]["ppo"]["budget"] == 18
+    assert payload["stages"]["ppo"]["updates"] == 3 * 2 * 2  # 3 batches of 6 frames x 2 epochs x 2 minibatches
+    for name in ("PPO", "No-op", "Random"):
+        assert len(payload["methods"][name]["episodes"]) == cfg.evaluation.episodes
+    assert "| PPO |" in (tmp_path / "metrics.md").read_text()
+    # resume=true on a finished run trains no further frame
+    before = load_checkpoint(tmp_path / "checkpoint.pt")["progress"]
+    ppo.main(_cfg(tmp_path, ["collect.random_trajectories=4", "collect.rounds=1", "collect.trajectories_per_round=2",
+                             "resume=true"]))
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["progress"] == before
+
+
+def test_ppo_on_one_fixed_goal(tmp_path):
+    cfg = _cfg(tmp_path, ["ppo.fixed_goal=left", "evaluation.episodes=1", "evaluation.compare_random=false"])
+    results = ppo.main(cfg)
+    assert list(results) == ["PPO", "No-op"]
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["ppo.epochs=0"], "ppo.epochs: expected a positive integer"),
+    (["ppo.total_frames=2"], "less than one episode"),
+    (["ppo.fixed_goal=nowhere"], "goal_split: expected 'train', 'test', 'all' or one of the goals"),
+])
+def test_bad_ppo_settings_stop_before_training(tmp_path, extra, message):
+    with pytest.raises(SystemExit, match=message):
+        ppo.main(_cfg(tmp_path, extra))
+    assert not (tmp_path / "checkpoint.pt").exists()
