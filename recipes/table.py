@@ -32,9 +32,9 @@ from deformnet_rl.scoring import short_name
 __all__ = ["METHODS", "main", "parse_arguments", "run_table", "write_table"]
 
 # method name -> recipe package (deformnet_recipes.<package>.<package> is its hydra main)
-METHODS = {"deformnet": "deformnet", "nerf_dy": "nerf_dy", "ppo": "ppo"}
+METHODS = {"deformnet": "deformnet", "nerf_dy": "nerf_dy", "ppo": "ppo", "nerf_rl": "nerf_rl"}
 # Table I's other baselines, not built yet: named so that asking for one says so instead of "unknown"
-PLANNED = ("nerf_rl", "dreamer_v2")
+PLANNED = ("dreamer_v2",)
 _TASK_DIR = Path(__file__).parent / "deformnet" / "task"
 
 

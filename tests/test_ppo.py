@@ -1,7 +1,9 @@
-"""The PPO baseline recipe on SyntheticPoke: every stage, DeformNet's budget, resume, one fixed goal, bad input."""
+"""The PPO and NeRF-RL baseline recipes on SyntheticPoke: every stage, DeformNet's budget, resume, one fixed goal,
+bad input."""
 import json
 
 import pytest
+import torch
 from hydra import compose, initialize_config_module
 from test_recipe import TINY
 
@@ -50,3 +52,31 @@ def test_bad_ppo_settings_stop_before_training(tmp_path, extra, message):
     with pytest.raises(SystemExit, match=message):
         ppo.main(_cfg(tmp_path, extra))
     assert not (tmp_path / "checkpoint.pt").exists()
+
+
+def _nerf_rl_cfg(tmp_path, extra=()):
+    with initialize_config_module(config_module="deformnet_recipes.nerf_rl", version_base="1.3"):
+        return compose(config_name="nerf_rl", overrides=[*PPO_TINY, f"output_dir={tmp_path}", "ppo.total_frames=12",
+                                                         *extra])
+
+
+def test_nerf_rl_trains_its_image_encoder_with_the_nerf_then_ppo_on_the_frozen_latent(tmp_path):
+    from deformnet_recipes.nerf_rl import nerf_rl
+
+    cfg = _nerf_rl_cfg(tmp_path)
+    results = nerf_rl.main(cfg)
+    assert list(results) == ["NeRF-RL", "No-op", "Random"]
+    info = json.loads((tmp_path / "metrics.json").read_text())["stages"]["nerf_rl"]
+    steps = cfg.env.max_steps
+    assert info["random_frames"] == cfg.collect.random_trajectories * steps and info["frames"] == 12
+    assert info["env_steps"] == info["random_frames"] + 12  # what it used in all, reported
+    assert info["nerf_updates"] == (cfg.collect.rounds + 1) * cfg.representation.updates
+    encoder = load_checkpoint(tmp_path / "encoder.pt")["encoder"]
+    actor = load_checkpoint(tmp_path / "checkpoint.pt")["actor"]
+    frozen = {k.split("encoder.", 1)[1]: v for k, v in actor.items() if ".encoder." in k}
+    assert frozen.keys() == encoder.keys()
+    assert all(torch.equal(frozen[k], encoder[k]) for k in encoder), "PPO changed the frozen encoder"
+    # resume=true: the finished encoder is reused, no NeRF update or PPO frame is repeated
+    again = nerf_rl.main(_nerf_rl_cfg(tmp_path, ["resume=true"]))
+    assert list(again) == ["NeRF-RL", "No-op", "Random"]
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["progress"]["frames"] == 12

@@ -1,4 +1,5 @@
-"""DeformNet modules: PointNet encoder, conditional NeRF and its renderer, RSSM parts."""
+"""DeformNet modules: PointNet encoder, conditional NeRF and its renderer, RSSM parts, a multi-view CNN."""
+from deformnet_rl.modules.multiview_cnn import MultiViewCNNEncoder
 from deformnet_rl.modules.nerf import ConditionalNeRF, ConditionalNeRFConfig, PositionalEncoding
 from deformnet_rl.modules.pointnet import PointNetEncoder, PointNetEncoderConfig
 from deformnet_rl.modules.rendering import NeRFRenderer, RenderingConfig, render_image, render_rays
@@ -15,6 +16,7 @@ __all__ = [
     "ConditionalNeRFConfig",
     "EmbeddingPredictor",
     "GoalConditionedRewardPredictor",
+    "MultiViewCNNEncoder",
     "NeRFRenderer",
     "PointNetEncoder",
     "PointNetEncoderConfig",

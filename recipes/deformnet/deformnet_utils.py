@@ -298,12 +298,18 @@ def method_label(cfg: DictConfig) -> str:
     return name if cfg.planner == "icem" else f"{name} ({cfg.planner})"
 
 
-def make_losses(cfg: DictConfig, encoder, renderer, world_model) -> tuple[NeRFLoss, DeformNetDynamicsLoss | LatentDynamicsLoss]:
+def make_nerf_loss(cfg: DictConfig, encoder, renderer) -> NeRFLoss:
+    """``NeRFLoss`` of ``encoder`` (a PointNet, or any module writing the latents, e.g. NeRF-RL's image CNN)
+    through ``renderer``, with ``representation.*``'s rays, background mask and depth weight."""
     r = cfg.representation
-    nerf_loss = NeRFLoss(encoder, renderer, num_rays=r.num_rays,
-                         workspace_bounds=[list(map(float, b)) for b in cfg.env.bounds] if r.mask_background else None,
-                         object_ray_fraction=r.object_ray_fraction if r.mask_background else 0.0,
-                         depth_weight=r.depth_weight if r.mask_background else 0.0)
+    return NeRFLoss(encoder, renderer, num_rays=r.num_rays,
+                    workspace_bounds=[list(map(float, b)) for b in cfg.env.bounds] if r.mask_background else None,
+                    object_ray_fraction=r.object_ray_fraction if r.mask_background else 0.0,
+                    depth_weight=r.depth_weight if r.mask_background else 0.0)
+
+
+def make_losses(cfg: DictConfig, encoder, renderer, world_model) -> tuple[NeRFLoss, DeformNetDynamicsLoss | LatentDynamicsLoss]:
+    nerf_loss = make_nerf_loss(cfg, encoder, renderer)
     if isinstance(world_model, LatentDynamicsEnsemble):
         return nerf_loss, LatentDynamicsLoss(world_model, lambda_embedding=cfg.dynamics.lambda_embedding)
     dynamics_loss = DeformNetDynamicsLoss(world_model, kl_alpha=cfg.dynamics.kl_alpha,

@@ -18,6 +18,7 @@ test goals and seeds, beside the No-op and Random rows. ``resume=true`` continue
 """
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -46,7 +47,7 @@ from deformnet_rl.checkpoint import (
 )
 from deformnet_rl.modules import PointNetEncoder
 
-__all__ = ["CloudGoalNet", "make_ppo_modules", "ppo_budget", "main"]
+__all__ = ["CloudGoalNet", "evaluate_and_write", "make_ppo_modules", "ppo_budget", "train_ppo", "validate_ppo", "main"]
 
 
 class CloudGoalNet(nn.Module):
@@ -67,24 +68,38 @@ class CloudGoalNet(nn.Module):
         return self.head(torch.cat([e, g], dim=-1))
 
 
-def make_ppo_modules(cfg: DictConfig, action_spec) -> tuple[ProbabilisticActor, ValueOperator]:
+def make_ppo_modules(cfg: DictConfig, action_spec, features: TensorDictModule | None = None,
+                     feature_dim: int | None = None) -> tuple[ProbabilisticActor, TensorDictModule]:
     """The actor (``TanhNormal`` inside the action bounds; its mean when no exploration mode is set, so
-    evaluation is deterministic and the collector samples) and the critic, separate networks as SB3's."""
+    evaluation is deterministic and the collector samples) and the critic, separate networks as SB3's.
+
+    Default: each reads the fused cloud and the goal cloud through its own :class:`CloudGoalNet`. With
+    ``features`` (a module writing ``"features"`` of size ``feature_dim``, e.g. NeRF-RL's frozen image
+    encoder), each is an MLP on those features instead."""
     p = cfg.ppo
-    lo, hi = np.asarray(cfg.env.bounds, dtype=np.float64)
-    net = dict(embedding_dim=p.embedding_dim, hidden=p.hidden_dim, position_center=tuple(float(c) for c in (lo + hi) / 2),
-               position_scale=float(np.linalg.norm(hi - lo) / 4))
     action_dim = int(action_spec.shape[-1])
-    keys = ["point_cloud", "goal_point_cloud"]
+    if features is None:
+        lo, hi = np.asarray(cfg.env.bounds, dtype=np.float64)
+        net = dict(embedding_dim=p.embedding_dim, hidden=p.hidden_dim,
+                   position_center=tuple(float(c) for c in (lo + hi) / 2), position_scale=float(np.linalg.norm(hi - lo) / 4))
+        keys = ["point_cloud", "goal_point_cloud"]
+
+        def head(out_dim, out_key):
+            return TensorDictModule(CloudGoalNet(out_dim, **net), in_keys=keys, out_keys=[out_key])
+    else:
+        def head(out_dim, out_key):
+            mlp = MLP(in_features=feature_dim, out_features=out_dim, num_cells=[p.hidden_dim, p.hidden_dim],
+                      activation_class=nn.Tanh)
+            return TensorDictSequential(features, TensorDictModule(mlp, in_keys=["features"], out_keys=[out_key]))
     policy_net = TensorDictSequential(
-        TensorDictModule(CloudGoalNet(2 * action_dim, **net), in_keys=keys, out_keys=["policy_params"]),
+        head(2 * action_dim, "policy_params"),
         TensorDictModule(NormalParamExtractor(), in_keys=["policy_params"], out_keys=["loc", "scale"]),
     )
     actor = ProbabilisticActor(policy_net, in_keys=["loc", "scale"], spec=action_spec.clone(),
                                distribution_class=TanhNormal,
                                distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
                                return_log_prob=True, default_interaction_type=InteractionType.DETERMINISTIC)
-    critic = ValueOperator(CloudGoalNet(1, **net), in_keys=keys)
+    critic = head(1, "state_value") if features is not None else ValueOperator(CloudGoalNet(1, **net), in_keys=keys)
     return actor.to(cfg.device), critic.to(cfg.device)
 
 
@@ -96,7 +111,8 @@ def ppo_budget(cfg: DictConfig) -> int:
     return (c.random_trajectories + c.rounds * c.trajectories_per_round) * cfg.env.max_steps
 
 
-def _validate(cfg: DictConfig, budget: int) -> None:
+def validate_ppo(cfg: DictConfig, budget: int) -> None:
+    """Reject ``ppo.*`` values PPO cannot run with (before any work)."""
     p = cfg.ppo
     for key in ("frames_per_batch", "minibatch_size", "epochs", "embedding_dim", "hidden_dim"):
         value = p[key]
@@ -107,21 +123,15 @@ def _validate(cfg: DictConfig, budget: int) -> None:
                          f"(env.max_steps={cfg.env.max_steps})")
 
 
-@hydra.main(config_path=".", config_name="ppo", version_base="1.3")
-def main(cfg: DictConfig) -> dict:
-    budget = ppo_budget(cfg)
-    try:
-        validate_config(cfg)
-        _validate(cfg, budget)
-        env = make_env(cfg, goal_split=cfg.ppo.fixed_goal or "train", seed=cfg.seed)
-    except ValueError as err:
-        raise SystemExit(f"deformnet-rl train: {err}") from None
-    out = Path(cfg.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt_path = out / "checkpoint.pt"
-    torch.manual_seed(cfg.seed)
+def train_ppo(cfg: DictConfig, env, actor, critic, out: Path, logger, *, budget: int) -> tuple[dict, dict]:
+    """PPO on ``env`` for ``budget`` frames (equal batches of whole episodes, at most ``ppo.frames_per_batch``
+    each), checkpointed to ``out/checkpoint.pt`` after every batch and resumed from it with ``resume=true``.
+
+    Returns:
+        ``(progress, stages)``: frames and updates done, and the training wall time.
+    """
     p = cfg.ppo
-    actor, critic = make_ppo_modules(cfg, env.action_spec)
+    ckpt_path = out / "checkpoint.pt"
     with torch.no_grad():  # materialise the lazy layers before the optimizer sees them
         probe = env.reset()
         actor(probe.clone())
@@ -131,8 +141,8 @@ def main(cfg: DictConfig) -> dict:
     loss = ClipPPOLoss(actor, critic, clip_epsilon=p.clip_epsilon, entropy_bonus=p.entropy_coeff > 0,
                        entropy_coeff=p.entropy_coeff if p.entropy_coeff > 0 else None, critic_coeff=p.critic_coeff,
                        loss_critic_type=p.loss_critic_type, normalize_advantage=p.normalize_advantage)
-    optim = torch.optim.Adam(loss.parameters(), lr=p.lr)
-    logger = make_logger(cfg, out)
+    trainable = [q for q in loss.parameters() if q.requires_grad]
+    optim = torch.optim.Adam(trainable, lr=p.lr)
     progress = {"frames": 0, "updates": 0}
     stages: dict[str, float] = {}
 
@@ -155,12 +165,14 @@ def main(cfg: DictConfig) -> dict:
         print(f"resumed from {ckpt_path}: {progress}")
 
     steps = cfg.env.max_steps
-    # whole episodes per batch (SB3's n_steps), no more than the budget
-    per_batch = max(steps, min(p.frames_per_batch, budget) // steps * steps)
-    remaining = (budget - progress["frames"]) // per_batch * per_batch
-    if budget % per_batch and progress["frames"] < budget:
-        print(f"ppo: the budget of {budget} frames is not a whole number of {per_batch}-frame batches; training on "
-              f"{budget // per_batch * per_batch}")
+    # the budget in equal batches of whole episodes, each at most ppo.frames_per_batch (SB3's n_steps) if it can
+    batches = math.ceil(budget / p.frames_per_batch)
+    per_batch = max(steps, budget // batches // steps * steps)
+    usable = budget // per_batch * per_batch
+    remaining = usable - progress["frames"]
+    if usable < budget and progress["frames"] < usable:
+        print(f"ppo: {budget} frames do not split into whole episodes of {steps} in {batches} batch(es); training on "
+              f"{usable} ({usable // per_batch} x {per_batch})")
     t0 = time.perf_counter()
     if remaining > 0:
         collector = Collector(env, actor, frames_per_batch=per_batch, total_frames=remaining, split_trajs=False,
@@ -168,7 +180,7 @@ def main(cfg: DictConfig) -> dict:
         collector.set_seed(cfg.seed + progress["frames"])
         buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(per_batch),
                                         sampler=SamplerWithoutReplacement(), batch_size=min(p.minibatch_size, per_batch))
-        bar = tqdm(total=budget // per_batch * per_batch, initial=progress["frames"], desc="ppo", unit="frame")
+        bar = tqdm(total=usable, initial=progress["frames"], desc="ppo", unit="frame")
         for batch in collector:
             batch = batch.reshape(-1)
             batch.set(("next", "reward"), batch.get(("next", "reward")) * p.reward_scale)
@@ -182,7 +194,7 @@ def main(cfg: DictConfig) -> dict:
                     total = losses["loss_objective"] + losses["loss_critic"] + losses.get("loss_entropy", 0.0)
                     optim.zero_grad()
                     total.backward()
-                    nn.utils.clip_grad_norm_(loss.parameters(), p.max_grad_norm)
+                    nn.utils.clip_grad_norm_(trainable, p.max_grad_norm)
                     optim.step()
                     progress["updates"] += 1
             progress["frames"] += batch.numel()
@@ -198,20 +210,43 @@ def main(cfg: DictConfig) -> dict:
         collector.shutdown()
     stages["train"] = stages.get("train", 0.0) + time.perf_counter() - t0
     checkpoint()
+    return progress, stages
 
+
+def evaluate_and_write(cfg: DictConfig, out: Path, actor, label: str, logger, stages: dict, info: dict) -> dict:
+    """Score the trained ``actor`` (its mean action) as ``label`` on the evaluation goals beside No-op and
+    Random, and write ``metrics.json``/``metrics.md`` (``info`` goes into the stages record)."""
     t0 = time.perf_counter()
     test_env = make_env(cfg, goal_split=cfg.evaluation.goal_split, seed=cfg.seed + 1000)
-    results, table = compare_policies(cfg, test_env, {"PPO": actor.eval()}, strips_dir=out, logger=logger)
+    results, table = compare_policies(cfg, test_env, {label: actor.eval()}, strips_dir=out, logger=logger)
     stages["evaluate"] = time.perf_counter() - t0
-    write_results(out, results, table, {"seconds": stages, "ppo": {"frames": progress["frames"], "budget": budget,
-                                                                   "updates": progress["updates"]}})
+    write_results(out, results, table, {"seconds": stages, label.lower().replace("-", "_"): info})
     goal = f"goal {cfg.ppo.fixed_goal!r} only" if cfg.ppo.fixed_goal else "the train goals"
-    print(f"\n{cfg.task.name} ({cfg.preset.name} preset), PPO trained {progress['frames']} frames on {goal}; "
+    print(f"\n{cfg.task.name} ({cfg.preset.name} preset), {label} trained {info['frames']} PPO frames on {goal}; "
           f"{cfg.evaluation.episodes} episodes on {cfg.evaluation.goal_split} goals:\n{table}\n")
     print(f"results: {out / 'metrics.json'}, {out / 'metrics.md'}")
-    env.close()
     test_env.close()
     return results
+
+
+@hydra.main(config_path=".", config_name="ppo", version_base="1.3")
+def main(cfg: DictConfig) -> dict:
+    budget = ppo_budget(cfg)
+    try:
+        validate_config(cfg)
+        validate_ppo(cfg, budget)
+        env = make_env(cfg, goal_split=cfg.ppo.fixed_goal or "train", seed=cfg.seed)
+    except ValueError as err:
+        raise SystemExit(f"deformnet-rl train: {err}") from None
+    out = Path(cfg.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    actor, critic = make_ppo_modules(cfg, env.action_spec)
+    logger = make_logger(cfg, out)
+    progress, stages = train_ppo(cfg, env, actor, critic, out, logger, budget=budget)
+    env.close()
+    return evaluate_and_write(cfg, out, actor, "PPO", logger, stages,
+                              {"frames": progress["frames"], "budget": budget, "updates": progress["updates"]})
 
 
 if __name__ == "__main__":
