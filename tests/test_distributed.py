@@ -185,11 +185,8 @@ def test_the_recipe_under_torchrun_trains_on_two_ranks_and_rank_0_alone_writes(t
     assert done.stdout.count("synthetic_poke (cpu preset)") == 1  # one results table, from rank 0
 
 
-@pytest.mark.parametrize("extra, expected", [
-    (["dynamics.batch_size=3"], "dynamics.batch_size=3 is the global batch and must divide among the 2 ranks"),
-    (["collect.random_trajectories=1", "collect.rounds=0"], "2 ranks but the buffer holds 1 trajectories"),
-])
-def test_torchrun_errors_name_the_problem(tmp_path, extra, expected):
-    done = _torchrun(tmp_path, *extra)
+def test_fewer_trajectories_than_ranks_is_an_error_under_torchrun(tmp_path):
+    # (a global batch that does not divide among the ranks: test_a_global_batch_that_does_not_divide...)
+    done = _torchrun(tmp_path, "collect.random_trajectories=1", "collect.rounds=0")
     assert done.returncode != 0
-    assert expected in done.stderr + done.stdout
+    assert "2 ranks but the buffer holds 1 trajectories" in done.stderr + done.stdout
