@@ -1,6 +1,7 @@
 # @package _global_
-# The longer CPU run (under an hour on 2 cores for Pinch): 5x the random data of `cpu`, two MPC rounds,
-# about 4x the updates, 10 test episodes.
+# The longer CPU run (under an hour on 2 cores for Pinch): about 2x the random data of `cpu`, two MPC rounds,
+# more dynamics updates, 10 test episodes. The NeRF keeps the quickstart's 200 updates per round: with 600
+# the Pinch run ended at 1.37x the No-op cost, with 200 at 0.89x (seed 0, 10 episodes; README).
 preset:
   name: cpu_long
 env:
@@ -12,7 +13,7 @@ collect:
 representation:
   nerf_hidden_dim: 128
   nerf_layers: 3
-  updates: 600
+  updates: 200
   batch_size: 2
 dynamics:
   updates: 1200
