@@ -149,7 +149,7 @@ def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: i
         collector.set_seed(seed)
     try:
         _store_batches(collector, episodes, done_before, desc, buffer, embedding_dim, progress, checkpoint, augment)
-    except RuntimeError as err:
+    except _worker_errors() as err:
         if parallel is None:
             raise
         # a worker died (TorchRL: "At least one process failed ..."): keep what is stored, say how to go on
@@ -160,6 +160,15 @@ def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: i
     finally:
         collector.shutdown()
     checkpoint.force()
+
+
+def _worker_errors() -> tuple[type[BaseException], ...]:
+    """What a dead worker raises: TorchRL's multi-process collector a ``RuntimeError``, Ray a ``RayError``."""
+    try:
+        from ray.exceptions import RayError
+    except ImportError:
+        return (RuntimeError,)
+    return (RuntimeError, RayError)
 
 
 def _store_batches(collector, episodes, done_before, desc, buffer, embedding_dim, progress, checkpoint, augment):
