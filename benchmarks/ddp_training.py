@@ -87,6 +87,7 @@ def _rank(rank: int, world: int, port: int, args: argparse.Namespace, result: st
             ranks.barrier()
             rates[name] = args.updates / (time.perf_counter() - t0)
         ranks.check_in_sync(encoder, renderer, world_model)
+        del steps, step  # DDP's reducers go before their process group
     if ranks.is_main:
         Path(result).write_text(json.dumps({"ranks": world, "threads_per_rank": torch.get_num_threads(), **rates}))
     ranks.close()

@@ -127,5 +127,9 @@ class DistributedContext:
             raise RuntimeError(f"the {what} of rank(s) {differ} differ from rank 0's")
 
     def close(self) -> None:
+        """Leave the group together: a barrier (every rank waits, up to ``timeout_s``, for the slowest),
+        then ``destroy_process_group``. Drop the :meth:`wrap` ped modules first: a DDP reducer freed after
+        its group was destroyed hung its process at exit at times (gloo, 2 CPU ranks)."""
         if self.enabled and dist.is_initialized():
+            dist.barrier()
             dist.destroy_process_group()

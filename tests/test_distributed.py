@@ -95,6 +95,7 @@ def _rank(rank: int, port: int, kind: str, out_dir: str) -> None:
             ctx.check_in_sync(loss, what="loss parameters")
         except RuntimeError as err:
             (Path(out_dir) / f"rank{rank}.err").write_text(str(err))
+        del model  # the DDP reducer goes before the group it belongs to (freed after it, it could hang)
     finally:
         ctx.close()
 

@@ -473,7 +473,8 @@ def main(cfg: DictConfig) -> dict:
         progress["round"] = round_ + 1
         periodic_checkpoint.force()
 
-    if not main_rank:  # rank 0 evaluates and writes the results
+    del rep_step, dyn_step  # DDP's reducers go before their process group (freed after it, they could hang)
+    if not main_rank:  # rank 0 evaluates and writes the results; this rank waits for it in close()
         ranks.close()
         return {}
     # -- stage 4: closed-loop evaluation on the held-out goals ------------------------------------------
