@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 from deformnet_recipes.deformnet.deformnet_utils import (
     UNSTORED_KEYS,
     check_ray_backend,
+    load_resume_checkpoint,
     log_scalars,
     make_env,
     make_logger,
@@ -56,8 +57,6 @@ from deformnet_recipes.deformnet.rungs import (
     true_costs,
 )
 from deformnet_rl.checkpoint import (
-    CheckpointError,
-    load_checkpoint,
     remove_stale_temporaries,
     rng_state,
     save_checkpoint,
@@ -272,10 +271,7 @@ def main(cfg: DictConfig) -> dict:
         for leftover in remove_stale_temporaries(ckpt_path):
             print(f"resume: removed {leftover.name}, left by a checkpoint write that was killed")
     if cfg.resume and ckpt_path.exists():
-        try:
-            state = load_checkpoint(ckpt_path)
-        except CheckpointError as err:
-            raise SystemExit(f"resume=true: {err}") from err
+        state = load_resume_checkpoint(ckpt_path)
         encoder.load_state_dict(state["encoder"])
         renderer.load_state_dict(state["renderer"])
         world_model.load_state_dict(state["world_model"])

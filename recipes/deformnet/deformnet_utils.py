@@ -440,6 +440,17 @@ def check_ray_backend(cfg: DictConfig) -> None:
                              "Ray instance") from None
 
 
+def load_resume_checkpoint(path: Path) -> dict:
+    """``resume=true``'s checkpoint at ``path``; a corrupt or unreadable one stops the run with one line
+    naming it (the previous checkpoint is kept beside it)."""
+    from deformnet_rl.checkpoint import CheckpointError, load_checkpoint
+
+    try:
+        return load_checkpoint(path)
+    except CheckpointError as err:
+        raise SystemExit(f"resume=true: {err}") from err
+
+
 def make_parallel_collector(cfg: DictConfig, workers: int, create_env_fn, policy_factory, frames_per_batch: int,
                             total_frames: int):
     """The collector of ``collect.workers`` workers: TorchRL's multi-process ``Collector``

@@ -30,21 +30,18 @@ from tqdm.auto import tqdm
 
 from deformnet_recipes.deformnet.deformnet import Periodic, collect, nerf_frames
 from deformnet_recipes.deformnet.deformnet_utils import (
-    make_env,
-    make_logger,
+    load_resume_checkpoint,
     make_nerf_loss,
     make_replay_buffer,
     make_representation,
-    validate_config,
 )
 from deformnet_recipes.ppo.ppo import (
     evaluate_and_write,
     make_ppo_modules,
-    ppo_budget,
+    start_ppo_run,
     train_ppo,
-    validate_ppo,
 )
-from deformnet_rl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from deformnet_rl.checkpoint import save_checkpoint
 from deformnet_rl.modules import MultiViewCNNEncoder
 
 __all__ = ["GoalViewFeatures", "main"]
@@ -74,10 +71,7 @@ def _train_encoder(cfg: DictConfig, env, out: Path, logger) -> tuple[MultiViewCN
     _, renderer = make_representation(cfg, env)  # the conditional NeRF decoder, sized as DeformNet's
     encoder_path = out / "encoder.pt"
     if cfg.resume and encoder_path.exists():
-        try:
-            state = load_checkpoint(encoder_path)
-        except CheckpointError as err:
-            raise SystemExit(f"resume=true: {err}") from err
+        state = load_resume_checkpoint(encoder_path)
         encoder.load_state_dict(state["encoder"])
         print(f"resumed: the encoder of {encoder_path} ({state['info']['updates']} NeRF updates)")
         return encoder, state["info"]
@@ -109,17 +103,7 @@ def _train_encoder(cfg: DictConfig, env, out: Path, logger) -> tuple[MultiViewCN
 
 @hydra.main(config_path=".", config_name="nerf_rl", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
-    budget = ppo_budget(cfg)
-    try:
-        validate_config(cfg)
-        validate_ppo(cfg, budget)
-        env = make_env(cfg, goal_split=cfg.ppo.fixed_goal or "train", seed=cfg.seed)
-    except ValueError as err:
-        raise SystemExit(f"deformnet-rl train: {err}") from None
-    out = Path(cfg.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed)
-    logger = make_logger(cfg, out)
+    budget, env, out, logger = start_ppo_run(cfg)
     encoder, info = _train_encoder(cfg, env, out, logger)
     features = TensorDictModule(GoalViewFeatures(encoder), in_keys=["rgb", "goal_rgb"], out_keys=["features"])
     actor, critic = make_ppo_modules(cfg, env.action_spec, features=features, feature_dim=2 * encoder.embedding_dim)

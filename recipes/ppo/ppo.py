@@ -36,18 +36,23 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from tqdm.auto import tqdm
 
-from deformnet_recipes.deformnet.deformnet_utils import make_env, make_logger, validate_config, write_results
+from deformnet_recipes.deformnet.deformnet_utils import (
+    load_resume_checkpoint,
+    make_env,
+    make_logger,
+    validate_config,
+    write_results,
+)
 from deformnet_recipes.deformnet.evaluation import compare_policies
 from deformnet_rl.checkpoint import (
-    CheckpointError,
-    load_checkpoint,
     rng_state,
     save_checkpoint,
     set_rng_state,
 )
 from deformnet_rl.modules import PointNetEncoder
 
-__all__ = ["CloudGoalNet", "evaluate_and_write", "make_ppo_modules", "ppo_budget", "train_ppo", "validate_ppo", "main"]
+__all__ = ["CloudGoalNet", "evaluate_and_write", "make_ppo_modules", "ppo_budget", "start_ppo_run", "train_ppo",
+           "validate_ppo", "main"]
 
 
 class CloudGoalNet(nn.Module):
@@ -132,10 +137,6 @@ def train_ppo(cfg: DictConfig, env, actor, critic, out: Path, logger, *, budget:
     """
     p = cfg.ppo
     ckpt_path = out / "checkpoint.pt"
-    with torch.no_grad():  # materialise the lazy layers before the optimizer sees them
-        probe = env.reset()
-        actor(probe.clone())
-        critic(probe.clone())
     # deactivate_vmap: the PointNet checks its input for NaN, a data-dependent branch vmap cannot trace
     advantage = GAE(gamma=p.gamma, lmbda=p.gae_lambda, value_network=critic, average_gae=False, deactivate_vmap=True)
     loss = ClipPPOLoss(actor, critic, clip_epsilon=p.clip_epsilon, entropy_bonus=p.entropy_coeff > 0,
@@ -152,10 +153,7 @@ def train_ppo(cfg: DictConfig, env, actor, critic, out: Path, logger, *, budget:
                          "config": OmegaConf.to_container(cfg, resolve=True)}, ckpt_path)
 
     if cfg.resume and ckpt_path.exists():
-        try:
-            state = load_checkpoint(ckpt_path)
-        except CheckpointError as err:
-            raise SystemExit(f"resume=true: {err}") from err
+        state = load_resume_checkpoint(ckpt_path)
         actor.load_state_dict(state["actor"])
         critic.load_state_dict(state["critic"])
         optim.load_state_dict(state["optim"])
@@ -229,8 +227,9 @@ def evaluate_and_write(cfg: DictConfig, out: Path, actor, label: str, logger, st
     return results
 
 
-@hydra.main(config_path=".", config_name="ppo", version_base="1.3")
-def main(cfg: DictConfig) -> dict:
+def start_ppo_run(cfg: DictConfig) -> tuple[int, object, Path, object]:
+    """What the PPO-trained recipes (PPO, NeRF-RL) start with: the budget, the checked config, the train
+    env (the train goals or ``ppo.fixed_goal``), the run folder and the logger; bad values stop here."""
     budget = ppo_budget(cfg)
     try:
         validate_config(cfg)
@@ -241,8 +240,13 @@ def main(cfg: DictConfig) -> dict:
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
+    return budget, env, out, make_logger(cfg, out)
+
+
+@hydra.main(config_path=".", config_name="ppo", version_base="1.3")
+def main(cfg: DictConfig) -> dict:
+    budget, env, out, logger = start_ppo_run(cfg)
     actor, critic = make_ppo_modules(cfg, env.action_spec)
-    logger = make_logger(cfg, out)
     progress, stages = train_ppo(cfg, env, actor, critic, out, logger, budget=budget)
     env.close()
     return evaluate_and_write(cfg, out, actor, "PPO", logger, stages,
