@@ -4,6 +4,7 @@
     deformnet-rl train method=nerf_dy task=pinch preset=cpu [key=value ...]
     deformnet-rl train method=ppo task=pinch preset=cpu [key=value ...]
     deformnet-rl train method=nerf_rl task=pinch preset=cpu [key=value ...]
+    deformnet-rl train method=dreamer_v2 task=pinch preset=cpu [key=value ...]
     deformnet-rl evaluate checkpoint=results/<run>/checkpoint.pt [evaluation.episodes=10 ...]
     deformnet-rl table tasks=[synthetic_poke] methods=[deformnet,nerf_dy] seeds=[0,1,2] preset=cpu output_dir=DIR
 
@@ -24,7 +25,7 @@ USAGE = __doc__
 # Errors that mean "the command line or a file it names is wrong": printed as one line, exit status 2.
 # Anything else is a bug and keeps its traceback.
 _USER_ERRORS = (ValueError, FileNotFoundError)
-METHODS = ("deformnet", "nerf_dy", "ppo", "nerf_rl")  # method=<name> of `train`: a recipe package under deformnet_recipes
+METHODS = ("deformnet", "nerf_dy", "ppo", "nerf_rl", "dreamer_v2")  # method=<name> of `train`: a recipe package under deformnet_recipes
 
 
 def _fail(command: str, err: BaseException) -> int:

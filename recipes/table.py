@@ -32,9 +32,8 @@ from deformnet_rl.scoring import short_name
 __all__ = ["METHODS", "main", "parse_arguments", "run_table", "write_table"]
 
 # method name -> recipe package (deformnet_recipes.<package>.<package> is its hydra main)
-METHODS = {"deformnet": "deformnet", "nerf_dy": "nerf_dy", "ppo": "ppo", "nerf_rl": "nerf_rl"}
-# Table I's other baselines, not built yet: named so that asking for one says so instead of "unknown"
-PLANNED = ("dreamer_v2",)
+METHODS = {"deformnet": "deformnet", "nerf_dy": "nerf_dy", "ppo": "ppo", "nerf_rl": "nerf_rl",
+           "dreamer_v2": "dreamer_v2"}
 _TASK_DIR = Path(__file__).parent / "deformnet" / "task"
 
 
@@ -79,9 +78,6 @@ def parse_arguments(argv: list[str]) -> dict:
     if unknown:
         raise ValueError(f"tasks: unknown {unknown}; expected some of {_tasks()}")
     for method in args["methods"]:
-        if method in PLANNED:
-            raise ValueError(f"methods: {method!r} is one of the paper's baselines not implemented in this version; "
-                             f"available: {sorted(METHODS)} (No-op and Random rows come with every cell)")
         if method not in METHODS:
             raise ValueError(f"methods: unknown {method!r}; available: {sorted(METHODS)} (No-op and Random rows come "
                              "with every cell)")

@@ -2,6 +2,7 @@
 import csv
 
 import pytest
+from test_dreamer_v2 import DREAMER_TINY
 from test_recipe import TINY
 
 from deformnet_recipes.cli import main as cli_main
@@ -10,7 +11,7 @@ from deformnet_recipes.table import parse_arguments, run_table, write_table
 CELL = [o for o in TINY if not o.startswith("task=")] + [
     "collect.rounds=0", "diagnostics.enabled=false", "evaluation.compare_oracle=false", "evaluation.video=false",
     "logger.backend=none", "dynamics.ensemble.members=2", "dynamics.ensemble.hidden_dim=16",
-    "dynamics.ensemble.depth=1"]
+    "dynamics.ensemble.depth=1", *[o for o in DREAMER_TINY if o.startswith("dreamer.")]]
 
 
 @pytest.mark.parametrize("argv, match", [
@@ -19,8 +20,8 @@ CELL = [o for o in TINY if not o.startswith("task=")] + [
     (["tasks=[synthetic_poke]", "methods=[deformnet]", "seeds=[0, x]"], "seeds: expected integers"),
     (["tasks=[synthetic_poke]", "methods=[deformnet]", "seeds=[0,0]"], "seeds: repeated"),
     (["tasks=[pinhc]", "methods=[deformnet]", "seeds=[0]"], r"tasks: unknown \['pinhc'\]; expected some of .*'pinch'"),
-    (["tasks=[pinch]", "methods=[dreamer]", "seeds=[0]"], r"unknown 'dreamer'; available: \['deformnet', 'nerf_dy', 'nerf_rl', 'ppo'\]"),
-    (["tasks=[pinch]", "methods=[dreamer_v2]", "seeds=[0]"], "'dreamer_v2' is one of the paper's baselines not implemented"),
+    (["tasks=[pinch]", "methods=[dreamer]", "seeds=[0]"],
+     r"unknown 'dreamer'; available: \['deformnet', 'dreamer_v2', 'nerf_dy', 'nerf_rl', 'ppo'\]"),
     (["tasks=[pinch]", "methods=[deformnet]", "seeds=[0]", "preset=fast"], "preset: unknown 'fast'"),
     (["tasks=[pinch]", "methods=[deformnet]", "seed=0"], r"the table takes lists, seeds=\[...\]"),
 ])
@@ -33,18 +34,18 @@ def test_bad_arguments_stop_before_any_run_with_the_valid_choices(argv, match, t
 
 
 def test_table_runs_every_cell_once_and_writes_table_one(tmp_path):
-    args = parse_arguments(["tasks=[synthetic_poke]", "methods=[deformnet,nerf_dy,ppo,nerf_rl]", "seeds=[0,1]",
+    args = parse_arguments(["tasks=[synthetic_poke]", "methods=[deformnet,nerf_dy,ppo,nerf_rl,dreamer_v2]", "seeds=[0,1]",
                             f"output_dir={tmp_path}", *CELL])
     result = run_table(args)
     assert result["failed"] == []
-    for method in ("deformnet", "nerf_dy", "ppo", "nerf_rl"):
+    for method in ("deformnet", "nerf_dy", "ppo", "nerf_rl", "dreamer_v2"):
         for seed in (0, 1):
             assert (tmp_path / "synthetic_poke" / method / f"seed{seed}" / "metrics.json").exists()
     with open(tmp_path / "table.csv") as f:
         rows = list(csv.DictReader(f))
     assert set(rows[0]) == {"task", "method", "metric", "mean", "std", "n"}
     methods = {r["method"] for r in rows}
-    assert methods == {"DeformNet", "No-op", "Random", "NeRF-dy (ensemble of 2)", "PPO", "NeRF-RL"}
+    assert methods == {"DeformNet", "No-op", "Random", "NeRF-dy (ensemble of 2)", "PPO", "NeRF-RL", "Dreamer-V2"}
     assert {r["metric"] for r in rows} == {"chamfer_distance", "earth_movers_distance", "soft_iou"}
     assert all(r["n"] == "2" for r in rows)  # two seeds behind every number
     table = (tmp_path / "table.md").read_text()

@@ -152,6 +152,35 @@ ppo:                         # method=ppo only (recipes/ppo): the PPO baseline, 
   embedding_dim: 64          # PointNet embedding of each cloud (current, goal)
   hidden_dim: 256            # MLP widths of the actor and the critic heads
 
+dreamer:                     # method=dreamer_v2 only (recipes/dreamer_v2): V2's settings (Hafner et al. 2021, DMC),
+                             # sized down for the CPU; the paper preset restores V2's sizes
+  updates: 500               # world model + actor + critic updates after each collection (random, then every round)
+  batch_size: 16             # whole trajectories per update
+  embedding_dim: 64          # the multi-view CNN's embedding (the goal embedding too)
+  cnn_channels: [16, 32, 64]  # V2: 48, 96, 192, 384 (depth 48)
+  hidden_dim: 200            # MLP and RSSM widths (V2: 400 for the heads, 600 for the RSSM)
+  belief_dim: 200            # GRU state h (V2: 600)
+  num_categoricals: 16       # V2: 32 x 32
+  num_classes: 16
+  image_size: 32             # views decoded at this size (area-downsampled targets)
+  decoder_depth: 16          # TorchRL DreamerV3ImageDecoder base channels
+  decoder_mults: [1, 2, 4]
+  kl_scale: 1.0              # V2 (DMC): 1.0
+  kl_balance: 0.8            # V2: 0.8 on KL(sg(q) || p), 0.2 on KL(q || sg(p))
+  free_nats: 1.0             # V2 (DMC): 1.0
+  continue_scale: 1.0        # V2's discount head (the env terminates on success)
+  reward_scale: 100.0        # rewards (-cost, metres) x this, as dynamics.reward_scale
+  imagination_horizon: null  # null: env.max_steps (an episode; V2: 15)
+  gamma: 0.99                # V2: 0.99
+  lmbda: 0.95                # V2: 0.95
+  actor_entropy: 1.0e-4      # V2 (DMC): 1e-4
+  model_lr: 3.0e-4           # V2 (DMC): 3e-4, actor and critic 8e-5, Adam eps 1e-5, gradient clip 100
+  actor_lr: 8.0e-5
+  critic_lr: 8.0e-5
+  grad_clip: 100.0
+  slow_critic_every: 100     # V2: the slow critic copied every 100 updates
+  log_every: 50
+
 distributed:                 # torchrun --nproc-per-node=N (README "Scaling out"): DDP over the updates; the batch
                              # sizes above are global and must divide by N; rank 0 collects, logs and evaluates
   timeout_s: 7200            # how long the other ranks wait for rank 0 (collection, diagnostics) before failing

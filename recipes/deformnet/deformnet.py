@@ -126,11 +126,12 @@ class CollectionError(RuntimeError):
 
 
 def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: int, progress: dict, desc: str,
-            checkpoint: Periodic, augment=None, parallel: tuple | None = None) -> None:
+            checkpoint: Periodic, augment=None, parallel: tuple | None = None, keep: tuple = ()) -> None:
     """Collect ``episodes`` trajectories with a TorchRL ``Collector`` into ``buffer`` (one per batch),
     checkpointing as often as ``checkpoint`` allows and once at the end. ``augment`` (optional) maps a
     trajectory to extra copies (``collect.rotation_augmentation``), stored after it as trajectories of
-    their own. ``parallel = (workers, create_env_fn, policy_factory, seed, cfg)`` collects with ``workers``
+    their own. ``keep``: entries of ``UNSTORED_KEYS`` to store all the same (Dreamer-V2 keeps ``goal_rgb``).
+    ``parallel = (workers, create_env_fn, policy_factory, seed, cfg)`` collects with ``workers``
     workers (``make_parallel_collector``: TorchRL's multi-process collector or its RayCollector, one
     trajectory per worker per batch, seeds from ``seed``); ``policy_factory`` is ``None`` for random actions."""
     done_before = progress["collected"]
@@ -147,7 +148,8 @@ def collect(env, policy, episodes: int, max_steps: int, buffer, embedding_dim: i
                                             batches * workers * max_steps)
         collector.set_seed(seed)
     try:
-        _store_batches(collector, episodes, done_before, desc, buffer, embedding_dim, progress, checkpoint, augment)
+        _store_batches(collector, episodes, done_before, desc, buffer, embedding_dim, progress, checkpoint, augment,
+                       [key for key in UNSTORED_KEYS if key not in keep])
     except _worker_errors() as err:
         if parallel is None:
             raise
@@ -170,10 +172,11 @@ def _worker_errors() -> tuple[type[BaseException], ...]:
     return (RuntimeError, RayError)
 
 
-def _store_batches(collector, episodes, done_before, desc, buffer, embedding_dim, progress, checkpoint, augment):
+def _store_batches(collector, episodes, done_before, desc, buffer, embedding_dim, progress, checkpoint, augment,
+                   unstored):
     with tqdm(total=episodes, initial=done_before, desc=desc, unit="traj") as bar:
         for batch in collector:
-            batch = batch.exclude(*UNSTORED_KEYS).cpu()
+            batch = batch.exclude(*unstored).cpu()
             # one trajectory per worker: (workers, T) from the multi-process collector, (T,) from one process
             trajectories = batch.unbind(0) if batch.ndim == 2 else [batch]
             for traj in trajectories:

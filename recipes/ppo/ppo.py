@@ -211,16 +211,19 @@ def train_ppo(cfg: DictConfig, env, actor, critic, out: Path, logger, *, budget:
     return progress, stages
 
 
-def evaluate_and_write(cfg: DictConfig, out: Path, actor, label: str, logger, stages: dict, info: dict) -> dict:
+def evaluate_and_write(cfg: DictConfig, out: Path, actor, label: str, logger, stages: dict, info: dict, *,
+                       fixed_goal: str | None = "ppo") -> dict:
     """Score the trained ``actor`` (its mean action) as ``label`` on the evaluation goals beside No-op and
-    Random, and write ``metrics.json``/``metrics.md`` (``info`` goes into the stages record)."""
+    Random, and write ``metrics.json``/``metrics.md`` (``info`` goes into the stages record). ``fixed_goal``:
+    the one goal it trained on, if any (``"ppo"``: ``ppo.fixed_goal``), for the printed summary."""
     t0 = time.perf_counter()
     test_env = make_env(cfg, goal_split=cfg.evaluation.goal_split, seed=cfg.seed + 1000)
     results, table = compare_policies(cfg, test_env, {label: actor.eval()}, strips_dir=out, logger=logger)
     stages["evaluate"] = time.perf_counter() - t0
     write_results(out, results, table, {"seconds": stages, label.lower().replace("-", "_"): info})
-    goal = f"goal {cfg.ppo.fixed_goal!r} only" if cfg.ppo.fixed_goal else "the train goals"
-    print(f"\n{cfg.task.name} ({cfg.preset.name} preset), {label} trained {info['frames']} PPO frames on {goal}; "
+    fixed_goal = cfg.ppo.fixed_goal if fixed_goal == "ppo" else fixed_goal
+    goal = f"goal {fixed_goal!r} only" if fixed_goal else "the train goals"
+    print(f"\n{cfg.task.name} ({cfg.preset.name} preset), {label} trained on {info['frames']} env steps on {goal}; "
           f"{cfg.evaluation.episodes} episodes on {cfg.evaluation.goal_split} goals:\n{table}\n")
     print(f"results: {out / 'metrics.json'}, {out / 'metrics.md'}")
     test_env.close()

@@ -1,0 +1,1 @@
+"""Dreamer-V2 baseline recipe."""
