@@ -323,6 +323,8 @@ def validate_dreamer(cfg: DictConfig) -> None:
         value = d[key]
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ValueError(f"dreamer.{key}: expected a positive integer, got {value!r}")
+    if not 0.0 <= d.kl_balance <= 1.0:
+        raise ValueError(f"dreamer.kl_balance: expected a weight in [0, 1], got {d.kl_balance!r}")
     if d.embedding_dim < 2:
         raise ValueError(f"dreamer.embedding_dim: expected >= 2, got {d.embedding_dim}")
     if d.image_size % 2 ** len(d.decoder_mults):

@@ -34,3 +34,14 @@ planning:
   objective: terminal     # eq. (1): the reward head's cost of the final predicted state
 evaluation:
   episodes: 100
+dreamer:                  # Dreamer-V2's own sizes (Hafner et al. 2021): CNN depth 48, RSSM 600, 32 x 32 latents
+  updates: 1000
+  batch_size: 16
+  cnn_channels: [48, 96, 192, 384]
+  hidden_dim: 400
+  belief_dim: 600
+  num_categoricals: 32
+  num_classes: 32
+  image_size: 64
+  decoder_depth: 48
+  decoder_mults: [1, 2, 4, 8]
