@@ -54,8 +54,13 @@ def test_the_goal_rides_through_imagination_unchanged_and_conditions_the_actor(t
     n, g = 5, agent.goal_dim
     belief = torch.randn(n, agent.belief_dim)
     start = TensorDict({"state": torch.zeros(n, agent.state_dim), "belief": belief}, [n])
-    _, imagined = trainer.actor_loss(start)
+    losses, imagined = trainer.actor_loss(start)
     assert imagined.shape[-1] == cfg.env.max_steps
+    # dynamics backpropagation: the gradient flows through the model into the actor, and updates the actor only
+    losses["loss_actor"].backward()
+    assert all(p.grad is not None for p in agent.actor_net.parameters())
+    for part in (agent.prior, agent.reward_head, agent.continue_head, agent.slow_value):
+        assert all(p.grad is None for p in part.parameters())
     carried = imagined.get(("next", "belief"))[..., -g:]
     assert torch.equal(carried, belief[:, None, -g:].expand_as(carried)), "the goal embedding changed in imagination"
     # two goals, same latent: different actions (the actor reads the goal)

@@ -58,7 +58,7 @@ from torchrl.modules import MLP, DreamerV3ImageDecoder, RSSMRolloutV3, WorldMode
 from torchrl.modules.distributions import TanhNormal
 from torchrl.modules.models.model_based import DreamerActor
 from torchrl.objectives import DreamerV3ActorLoss, DreamerV3ModelLoss
-from torchrl.objectives.utils import ValueEstimators, hold_out_net
+from torchrl.objectives.utils import ValueEstimators
 from tqdm.auto import tqdm
 
 from deformnet_recipes.deformnet.deformnet import Periodic, collect
@@ -382,13 +382,12 @@ class _Trainer:
         beliefs = torch.cat([out.get("belief")[:, :1], out.get(("next", "belief"))], 1).detach()
         start = TensorDict({"state": starts.reshape(-1, agent.state_dim),
                             "belief": beliefs.reshape(-1, agent.belief_dim)}, [starts.shape[0] * starts.shape[1]])
-        with hold_out_net(agent.encoder):
-            actor_losses, imagined = self.actor_loss(start)
+        # (the actor loss holds the imagination env's parameters out: the dynamics gradient reaches the actor only)
+        actor_losses, imagined = self.actor_loss(start)
         self.actor_optim.zero_grad()
         actor_losses["loss_actor"].backward()
         nn.utils.clip_grad_norm_(self.actor_params, d.grad_clip)
         self.actor_optim.step()
-        self.model_optim.zero_grad()  # the actor's dynamics gradient reached the model: not the model's update
 
         # the critic: V2's MSE to the (slow critic's) lambda returns on the imagined states, discount-weighted
         imagined = imagined.detach()
