@@ -6,6 +6,10 @@ sand, PBD cloth; ``gs.cpu`` by default). Keyword arguments of ``gymnasium.make``
 :class:`deformnet_envs.env.DeformableEnv` (``preset``, ``num_views``, ``resolution``,
 ``randomize_lighting``, ``goal_split``, ``max_steps``, ``device``).
 
+It also registers ``DeformNet/ManiSkill2-Pinch-v0`` and ``DeformNet/ManiSkill2-Write-v0``:
+:class:`deformnet_envs.backends.maniskill2.ManiSkill2Env` (mani-skill2 0.5.3, in its own venv:
+``bash scripts/maniskill2_venv.sh``); ``gymnasium.make`` needs ``level_dir=`` there.
+
 Examples:
     >>> import gymnasium as gym
     >>> import deformnet_envs
@@ -49,6 +53,12 @@ for _name, _make in TASKS.items():
     if f"DeformNet/{_name}-v0" not in gym.registry:
         # Truncation is the env's own (task max_steps); no TimeLimit wrapper on top.
         gym.register(id=f"DeformNet/{_name}-v0", entry_point=_make)
+
+# mani-skill2 0.5.3's soft-body tasks (own venv); registering imports nothing of mani-skill2.
+for _task in ("Pinch", "Write"):
+    if f"DeformNet/ManiSkill2-{_task}-v0" not in gym.registry:
+        gym.register(id=f"DeformNet/ManiSkill2-{_task}-v0",
+                     entry_point="deformnet_envs.backends.maniskill2:ManiSkill2Env", kwargs={"task": _task})
 
 # An analytic, simulator-free task with the same contract, for tests and quick pipeline checks.
 if "DeformNet/SyntheticPoke-v0" not in gym.registry:

@@ -14,18 +14,24 @@ This is an env adapter, not a :class:`~deformnet_envs.backends.base.SimBackend`:
 Panda's links under a controller (the action is ManiSkill2's, e.g. ``pd_ee_delta_pose``), not the
 kinematic boxes that interface teleports.
 
-What it needs, measured (``missing_requirements`` probes each for real, nothing is guessed):
+Two paths, picked by ``device`` (no fallback from one to the other):
 
-* ``mani_skill2 == 0.5.3`` and ``sapien == 2.2.2`` (which pin ``numpy < 1.24``; its build needs
-  ``setuptools < 70``): they live in their own venv, ``bash scripts/maniskill2_venv.sh``;
-* a Vulkan loader (Debian ``libvulkan1``) *and* a Vulkan device SAPIEN accepts: with Mesa's CPU driver
-  (lavapipe) SAPIEN 2.2.2 stops with "Cannot find a suitable rendering device";
-* an NVIDIA GPU with a CUDA driver: the MPM model, simulator and kernels are created with
-  ``device="cuda"`` hard-coded;
-* on first use only, while ``warp_maniskill/warp/bin/warp.so`` is not built yet: CUDA <= 12's ``nvcc``
-  found the way warp does (``$CUDA_HOME`` / ``$CUDA_PATH``, else ``nvcc`` on ``PATH`` with
-  ``../lib64/libcudart.so``); its build passes ``-gencode=arch=compute_52`` and ``compute_70``, which
-  CUDA 13.0's nvcc rejects ("nvcc fatal: Unsupported gpu architecture 'compute_52'").
+* ``device="cpu"`` (the default; measured on a 2-core Debian 12 machine without a GPU): the run-time
+  patches of :mod:`deformnet_envs.backends.maniskill2_cpu` (each listed there with its reason) run the MPM
+  kernels on the CPU through warp's host (g++) path, and SAPIEN renders on Mesa's lavapipe through the
+  Vulkan layer ``VK_LAYER_DEFORMNET_hide_semaphore_fd`` (``scripts/vk_hide_semaphore_fd``). It needs
+  ``mani_skill2 == 0.5.3`` and ``sapien == 2.2.2`` in their own venv, the Vulkan loader, lavapipe (Mesa
+  >= 25, Debian ``bookworm-backports``; Debian 12's own Mesa 22.3 was not enough), the layer built in the
+  venv, and g++: ``bash scripts/maniskill2_venv.sh`` installs all of it.
+* ``device="cuda"``: mani-skill2 unchanged, as its authors run it (never run here). It needs an NVIDIA
+  GPU with a CUDA driver, a Vulkan device SAPIEN accepts, and, on first use only, while
+  ``warp_maniskill/warp/bin/warp.so`` is not built yet, CUDA <= 12's ``nvcc`` found the way warp does
+  (``$CUDA_HOME`` / ``$CUDA_PATH``, else ``nvcc`` on ``PATH`` with ``../lib64/libcudart.so``); its build
+  passes ``-gencode=arch=compute_52`` and ``compute_70``, which CUDA 13.0's nvcc rejects.
+  One process holds one path: the CPU patches are process-wide, so a ``"cuda"`` env after a ``"cpu"``
+  one is refused.
+
+:func:`missing_requirements` probes each requirement of a path for real; nothing is guessed.
 
 Camera conventions (all 4x4 homogeneous, world z up). A SAPIEN camera *pose* ``P`` (what
 ``CameraConfig(p, q)`` sets; ``q`` is ``(w, x, y, z)``) has x forward, y left, z up. With columns giving
@@ -82,6 +88,8 @@ __all__ = [
 
 MANISKILL2_VERSION = "0.5.3"
 SAPIEN_VERSION = "2.2.2"
+DEVICES = ("cpu", "cuda")
+SETUP = "bash scripts/maniskill2_venv.sh"
 MAX_NVCC_MAJOR = 12
 TASKS = ("Pinch", "Write")
 # mani-skill2's registrations (pinch_env.py, write_env.py); the env is built directly, not by gym.make.
@@ -258,22 +266,43 @@ def _probe_vulkan_loader() -> Requirement:
     try:
         ctypes.CDLL("libvulkan.so.1")
     except OSError as err:
-        return Requirement("vulkan", False, f"no Vulkan loader: {err} (Debian: apt-get install libvulkan1 "
-                                            f"and a GPU's Vulkan driver)")
+        return Requirement("vulkan", False, f"no Vulkan loader: {err} (Debian: apt-get install libvulkan1; "
+                                            f"{SETUP} installs it with lavapipe)")
     return Requirement("vulkan", True)
 
 
-def _probe_vulkan_device() -> Requirement:
+def _probe_vulkan_device(device: str = "cpu") -> Requirement:
     # In a child process: a broken Vulkan ICD can abort the process that creates the renderer.
+    env = dict(os.environ)
+    if device == "cpu":
+        from deformnet_envs.backends import maniskill2_cpu
+
+        d = maniskill2_cpu.layer_dir()
+        if not (d / "libVkLayer_DEFORMNET_hide_semaphore_fd.so").is_file():
+            return Requirement("vulkan-layer", False, f"the Vulkan layer {maniskill2_cpu.LAYER_NAME} is not built in "
+                                                      f"{d} (SAPIEN cannot start on lavapipe without it): run {SETUP}")
+        env["VK_LAYER_PATH"] = os.pathsep.join([str(d), env.get("VK_LAYER_PATH", "")]).rstrip(os.pathsep)
+        env["VK_INSTANCE_LAYERS"] = os.pathsep.join(
+            [env.get("VK_INSTANCE_LAYERS", ""), maniskill2_cpu.LAYER_NAME]).lstrip(os.pathsep)
     code = "import sapien.core as s; s.SapienRenderer(offscreen_only=True)"
     try:
-        run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+        run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
     except subprocess.TimeoutExpired:
         return Requirement("vulkan-device", False, "SAPIEN's renderer did not start within 120 s")
     if run.returncode != 0:
         last = (run.stderr.strip().splitlines() or [f"exit code {run.returncode}"])[-1]
-        return Requirement("vulkan-device", False, f"no Vulkan device SAPIEN {SAPIEN_VERSION} accepts: {last}")
+        hint = (f" (the CPU path needs Mesa >= 25's lavapipe: {SETUP} installs it from bookworm-backports)"
+                if device == "cpu" else "")
+        return Requirement("vulkan-device", False,
+                           f"no Vulkan device SAPIEN {SAPIEN_VERSION} accepts: {last}{hint}")
     return Requirement("vulkan-device", True)
+
+
+def _probe_host_compiler() -> Requirement:
+    if shutil.which("g++") is None:
+        return Requirement("g++", False, "no g++: warp_maniskill compiles its CPU kernels (and the CPU warp.so) "
+                                         "with it (apt-get install g++)")
+    return Requirement("g++", True)
 
 
 def _probe_cuda_gpu() -> Requirement:
@@ -339,37 +368,41 @@ def _probe_nvcc() -> Requirement:
     return Requirement("nvcc", True, f"nvcc {major}.{minor} at {home}")
 
 
-def missing_requirements(check_device: bool = True) -> list[Requirement]:
-    """Probe every requirement and return the unmet ones (empty when the backend can run).
+def missing_requirements(check_device: bool = True, device: str = "cpu") -> list[Requirement]:
+    """Probe every requirement of the ``device`` path and return the unmet ones (empty when it can run).
 
     Args:
-        check_device: also start SAPIEN's renderer (a child process, about a second) and probe the CUDA
-            toolchain; only done when the packages and the Vulkan loader are present.
+        check_device: also start SAPIEN's renderer (a child process, about a second) and, for ``"cuda"``,
+            probe the CUDA toolchain; the renderer only when the packages and the Vulkan loader are present.
+        device: ``"cpu"`` (warp on the host, lavapipe) or ``"cuda"`` (mani-skill2 unchanged).
     """
+    if device not in DEVICES:
+        raise ValueError(f"device: expected one of {DEVICES}, got {device!r}")
     found = [
         _probe_package("mani_skill2", "mani-skill2", MANISKILL2_VERSION),
         _probe_package("sapien", "sapien", SAPIEN_VERSION),
         _probe_vulkan_loader(),
-        _probe_cuda_gpu(),
     ]
+    found.append(_probe_host_compiler() if device == "cpu" else _probe_cuda_gpu())
     if check_device:
         if found[1].ok and found[2].ok:
-            found.append(_probe_vulkan_device())
-        found.append(_probe_nvcc())
+            found.append(_probe_vulkan_device(device))
+        if device == "cuda":
+            found.append(_probe_nvcc())
     return [r for r in found if not r.ok]
 
 
-def maniskill2_available(check_device: bool = True) -> tuple[bool, str]:
-    """``(True, "")`` when the backend can run here, else ``(False, reason)`` naming every missing part."""
-    missing = missing_requirements(check_device)
+def maniskill2_available(check_device: bool = True, device: str = "cpu") -> tuple[bool, str]:
+    """``(True, "")`` when the ``device`` path can run here, else ``(False, reason)`` naming every missing part."""
+    missing = missing_requirements(check_device, device)
     return (not missing), "; ".join(r.detail for r in missing)
 
 
-def require_maniskill2(check_device: bool = True) -> None:
-    """Raise ``ImportError`` naming every missing requirement of the ManiSkill2 backend."""
-    ok, reason = maniskill2_available(check_device)
+def require_maniskill2(check_device: bool = True, device: str = "cpu") -> None:
+    """Raise ``ImportError`` naming every missing requirement of the ManiSkill2 backend's ``device`` path."""
+    ok, reason = maniskill2_available(check_device, device)
     if not ok:
-        raise ImportError(f"the ManiSkill2 backend cannot run here: {reason}")
+        raise ImportError(f"the ManiSkill2 backend ({device}) cannot run here: {reason}")
 
 
 # -- the env adapter ------------------------------------------------------------------------------------
@@ -428,7 +461,9 @@ class ManiSkill2Env(gym.Env):
         control_mode: a ManiSkill2 Panda controller (``"pd_ee_delta_pose"`` by default).
         reward_mode: ManiSkill2's reward (``"dense"`` by default).
         max_episode_steps: truncation (default: ManiSkill2's registration, 300 for Pinch, 200 for Write).
-        check_device: probe the renderer and CUDA toolchain too before building.
+        check_device: probe the renderer (and, for ``"cuda"``, the CUDA toolchain) before building.
+        device: ``"cpu"`` (mani-skill2 patched at run time, :mod:`~deformnet_envs.backends.maniskill2_cpu`)
+            or ``"cuda"`` (mani-skill2 unchanged).
 
     Raises:
         ImportError: naming every missing requirement (see :func:`missing_requirements`).
@@ -462,10 +497,21 @@ class ManiSkill2Env(gym.Env):
         reward_mode: str = "dense",
         max_episode_steps: int | None = None,
         check_device: bool = True,
+        device: str = "cpu",
     ):
         if task not in TASKS:
             raise ValueError(f"task: expected one of {TASKS}, got {task!r}")
-        require_maniskill2(check_device)
+        if device not in DEVICES:
+            raise ValueError(f"device: expected one of {DEVICES}, got {device!r}")
+        require_maniskill2(check_device, device)
+        from deformnet_envs.backends import maniskill2_cpu
+
+        if device == "cpu":
+            maniskill2_cpu.apply_cpu_patches()
+        elif maniskill2_cpu.cpu_patches_applied():
+            raise RuntimeError("device='cuda': this process already patched mani-skill2 for the CPU "
+                               "(a device='cpu' env was built); use one device per process")
+        self.device = device
         level_dir = Path(level_dir).resolve()
         self._levels = sorted(p.name for p in level_dir.glob("*.h5")) if level_dir.is_dir() else []
         if not self._levels:
@@ -536,11 +582,7 @@ class ManiSkill2Env(gym.Env):
     def step(self, action):
         if self._goal is None:
             raise RuntimeError("step() called before reset()")
-        a = np.asarray(action, dtype=np.float32)
-        if a.shape != self.action_space.shape:
-            raise ValueError(f"action: expected shape {self.action_space.shape}, got {a.shape}")
-        if not np.isfinite(a).all():
-            raise ValueError(f"action: non-finite entries in {a.tolist()}")
+        a = self._check_action(action)
         raw, reward, terminated, truncated, info = self._env.step(a)
         self._steps += 1
         truncated = bool(truncated) or self._steps >= self.max_episode_steps
@@ -550,6 +592,26 @@ class ManiSkill2Env(gym.Env):
         self._env.close()
 
     # -- internals ------------------------------------------------------------------------------------
+    def _check_action(self, action) -> np.ndarray:
+        """The Genesis envs' checks and messages: numeric, the right shape, finite, within the bounds."""
+        if type(action).__module__.startswith("torch"):
+            action = action.detach().cpu().numpy()
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            raise TypeError(f"action: expected a numeric array, got {type(action).__name__}") from err
+        shape = self.action_space.shape
+        if a.shape != shape:
+            raise ValueError(f"action: expected shape {shape} (ManiSkill2 {self._env.control_mode}), got {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"action: non-finite entries (NaN/inf) in {a.tolist()}")
+        lo, hi = self.action_space.low.astype(np.float64), self.action_space.high.astype(np.float64)
+        bad = (a < lo - 1e-6) | (a > hi + 1e-6)
+        if bad.any():
+            raise ValueError(f"action: entries {np.flatnonzero(bad).tolist()} outside the action space's range "
+                             f"[{lo.min():g}, {hi.max():g}]: {a.tolist()}")
+        return np.clip(a, lo, hi).astype(self.action_space.dtype)
+
     def _goal_particles(self) -> np.ndarray:
         info = self._env.info
         x = info["end_state"]["mpm"]["x"] if self.task == "Pinch" else info["goal"]
