@@ -25,7 +25,9 @@ Command line (prints one JSON object)::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -131,7 +133,8 @@ def main(argv=None) -> None:
     parser.add_argument("--level-dir", default=None, help="folder with pinch/ and write/ level folders "
                                                           "(default: generated into a temporary folder)")
     args = parser.parse_args(argv)
-    with tempfile.TemporaryDirectory() as tmp:
+    # warp and mani-skill2 print progress to stdout: keep stdout for the JSON.
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(sys.stderr):
         root = Path(args.level_dir) if args.level_dir else Path(tmp)
         out = []
         for task in args.tasks:
