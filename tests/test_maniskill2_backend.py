@@ -1,7 +1,15 @@
-"""ManiSkill2 backend: camera conventions, generated levels, the import guard, and (GPU only) the envs."""
+"""ManiSkill2 backend: camera conventions, generated levels, the import guard, and the envs stepped for real.
+
+The real stepping lives in tests/test_maniskill2_real.py, which needs mani-skill2 (its own venv);
+:func:`test_real_stepping_in_the_maniskill2_venv` runs it there as a subprocess when the venv exists.
+"""
 import importlib.util
 import math
+import os
 import stat
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -340,16 +348,81 @@ def test_pinch_v0_reads_our_level_and_back_projects_its_goal_views_onto_the_goal
     assert float(dist.max()) < levels.PARTICLE_RADIUS * 1.1
 
 
-# -- the simulator (CUDA GPU + Vulkan + mani-skill2 venv) ---------------------------------------------
-_OK, _WHY = ms2.maniskill2_available(check_device=bool(importlib.util.find_spec("sapien")))
+# -- CPU path: version pin and guard (no mani-skill2 needed) -------------------------------------------
+def test_cpu_path_refuses_another_maniskill2_version(monkeypatch):
+    from deformnet_envs.backends import maniskill2_cpu
+
+    monkeypatch.setattr(maniskill2_cpu, "_APPLIED", False)
+    monkeypatch.setattr(maniskill2_cpu.importlib.metadata, "version", lambda dist: "0.5.2")
+    with pytest.raises(maniskill2_cpu.UnsupportedVersion, match=r"mani-skill2==0\.5\.3 only, found 0\.5\.2"):
+        maniskill2_cpu.apply_cpu_patches()
 
 
-@pytest.mark.skipif(not _OK, reason=_WHY)
+def test_cpu_path_names_the_missing_vulkan_layer_and_its_setup(tmp_path, monkeypatch):
+    from deformnet_envs.backends import maniskill2_cpu
+
+    monkeypatch.setattr(maniskill2_cpu, "layer_dir", lambda: tmp_path)
+    with pytest.raises(FileNotFoundError, match=r"VK_LAYER_DEFORMNET_hide_semaphore_fd is not built .*"
+                                                r"bash scripts/maniskill2_venv\.sh"):
+        maniskill2_cpu.enable_vulkan_layer()
+
+
+def test_backend_rejects_unknown_device_before_probing():
+    with pytest.raises(ValueError, match="device: expected one of"):
+        ms2.ManiSkill2Env("Pinch", level_dir=".", device="gpu")
+    with pytest.raises(ValueError, match="device: expected one of"):
+        ms2.missing_requirements(device="gpu")
+
+
+def test_vulkan_layer_source_builds_and_its_manifest_names_it(tmp_path):
+    import json
+    import shutil
+
+    src = Path(__file__).resolve().parents[1] / "scripts" / "vk_hide_semaphore_fd"
+    manifest = json.loads((src / "VkLayer_DEFORMNET_hide_semaphore_fd.json").read_text())["layer"]
+    assert manifest["name"] == "VK_LAYER_DEFORMNET_hide_semaphore_fd"
+    assert manifest["library_path"] == "./libVkLayer_DEFORMNET_hide_semaphore_fd.so"
+    # The loader checks vkCreateDevice's extensions against the layer's before the layer can drop them.
+    assert [e["name"] for e in manifest["device_extensions"]] == ["VK_KHR_external_semaphore_fd"]
+    if shutil.which("gcc") is None or not Path("/usr/include/vulkan/vk_layer.h").is_file():
+        pytest.skip("gcc or the Vulkan headers (libvulkan-dev) are missing: bash scripts/maniskill2_venv.sh installs them")
+    out = tmp_path / "layer.so"
+    subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-Wall", "-Werror", "-o", str(out),
+                    str(src / "vk_hide_semaphore_fd.c")], check=True, capture_output=True)
+    nm = subprocess.run(["nm", "-D", "--defined-only", str(out)], capture_output=True, text=True, check=True).stdout
+    for symbol in ("vkGetInstanceProcAddr", "vkGetDeviceProcAddr", "vkNegotiateLoaderLayerInterfaceVersion"):
+        assert symbol in nm
+
+
+# -- the simulator, stepped for real (in .venv-maniskill2) --------------------------------------------
+_ROOT = Path(__file__).resolve().parents[1]
+_MS2_PYTHON = _ROOT / ".venv-maniskill2" / "bin" / "python"
+
+
+@pytest.mark.maniskill2
+@pytest.mark.skipif(not _MS2_PYTHON.is_file() and importlib.util.find_spec("mani_skill2") is None,
+                    reason="no .venv-maniskill2: create it with bash scripts/maniskill2_venv.sh")
+def test_real_stepping_in_the_maniskill2_venv():
+    # mani-skill2 is not importable in the main venv (numpy < 1.24): its own interpreter runs the tests.
+    python = sys.executable if importlib.util.find_spec("mani_skill2") is not None else str(_MS2_PYTHON)
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTEST_", "VIRTUAL_ENV"))}
+    run = subprocess.run([python, "-W", "ignore", "-m", "pytest", "-q", "-m", "maniskill2", "-p", "no:cacheprovider",
+                          str(_ROOT / "tests" / "test_maniskill2_real.py")],
+                         cwd=_ROOT, env=env, capture_output=True, text=True, timeout=900)
+    tail = (run.stdout + run.stderr)[-3000:]
+    assert run.returncode == 0, tail
+    assert " passed" in run.stdout and "skipped" not in run.stdout.splitlines()[-1], tail
+
+
+_OK_CUDA, _WHY_CUDA = ms2.maniskill2_available(check_device=bool(importlib.util.find_spec("sapien")), device="cuda")
+
+
+@pytest.mark.skipif(not _OK_CUDA, reason=_WHY_CUDA)
 @pytest.mark.parametrize("task,make", [("Pinch", levels.generate_pinch_levels), ("Write", levels.generate_write_levels)])
-def test_maniskill2_env_observes_our_contract(task, make, tmp_path):
+def test_maniskill2_env_observes_our_contract_on_cuda(task, make, tmp_path):
     make(tmp_path)
     cams = ms2._default_cameras(task, 2, 64)
-    env = ms2.ManiSkill2Env(task, tmp_path, cameras=cams)
+    env = ms2.ManiSkill2Env(task, tmp_path, cameras=cams, device="cuda")
     obs, info = env.reset(seed=0)
     P = obs["particles"].shape[0]
     assert obs["rgb"].shape == (2, 64, 64, 3) and obs["rgb"].dtype == np.uint8
@@ -357,5 +430,5 @@ def test_maniskill2_env_observes_our_contract(task, make, tmp_path):
     expected = np.stack([look_at(c.eye, c.target).numpy() for c in cams])
     np.testing.assert_allclose(obs["extrinsics"], expected, atol=1e-4)
     obs, reward, terminated, truncated, info = env.step(np.zeros(env.action_space.shape))
-    assert np.isfinite(obs["particles"]).all() and np.isfinite(reward)
+    assert np.isfinite(reward) and np.isfinite(obs["particles"]).all()
     env.close()
