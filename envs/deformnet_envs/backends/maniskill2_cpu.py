@@ -267,8 +267,8 @@ def apply_cpu_patches() -> None:
     wp = _import_warp_fork()
     build_cpu_warp()
 
-    from mani_skill2.envs.mpm import base_env, pinch_env, write_env
     import mpm.height_rasterizer as height_rasterizer
+    from mani_skill2.envs.mpm import base_env, pinch_env, write_env
 
     wp.init()
     if "cpu" not in wp.get_devices():
