@@ -34,6 +34,17 @@ and only when asked (``ManiSkill2Env(device="cpu")``), exactly these things; not
    how to convert parameter 1") and CUDA never meets (``alloc_device`` wraps it in ``c_size_t``). The
    host allocator does the same as the device one: ``alloc_host(c_size_t(int(n)))``.
 
+7. The fork's CPU ``dense_volume_sample`` (``native/dense_volume.h``, the SDF of every mesh the MPM couples
+   with: the Panda's hand and fingers) interpolates trilinearly with ``c0 * (1 - w) + c1 * (1 - w)``
+   instead of ``c0 * (1 - w) + c1 * w`` (the CUDA branch uses the texture unit, which is right). The SDF
+   is then scaled by ``2 (1 - w)`` between voxel layers, so particles far from the hand read as "in
+   contact": measured in Write-v0, 50 N on the hand in the first MPM substep with the hand 13 cm above the
+   clay, the arm thrown 45 cm in one control step at zero action, the clay spread over the whole domain.
+   The kernels are compiled against a fixed copy of ``native/`` instead: :func:`warp_kernel_cache`
+   (``warp.config.kernel_cache_dir``) gets ``native/`` with that one line corrected, and warp's generated
+   kernels include ``../native/builtin.h`` relative to the cache, so they pick it up; the installed files
+   are not touched and the kernels built before the fix (warp's default cache) are not reused.
+
 Only mani-skill2 0.5.3 (and its bundled warp_maniskill 0.3.1) is patched; another version is refused
 (:class:`UnsupportedVersion`) since every patch replaces a function whose body was read in 0.5.3.
 """
@@ -55,7 +66,7 @@ LAYER_NAME = "VK_LAYER_DEFORMNET_hide_semaphore_fd"
 SETUP = "bash scripts/maniskill2_venv.sh"
 
 __all__ = ["LAYER_NAME", "UnsupportedVersion", "apply_cpu_patches", "build_cpu_warp", "cpu_patches_applied",
-           "enable_vulkan_layer", "layer_dir", "warp_library"]
+           "enable_vulkan_layer", "layer_dir", "warp_kernel_cache", "warp_library"]
 
 
 class UnsupportedVersion(RuntimeError):
@@ -131,6 +142,44 @@ def build_cpu_warp(force: bool = False) -> Path:
         raise RuntimeError(f"building warp_maniskill's CPU warp.so failed ({' '.join(cmd)}):\n{run.stderr[-4000:]}")
     os.replace(tmp, lib)
     return lib
+
+
+_DENSE_VOLUME_BUG = "return c0 * (1 - frac_w) + c1 * (1 - frac_w);"
+_DENSE_VOLUME_FIX = "return c0 * (1 - frac_w) + c1 * frac_w;"
+_FIXES_VERSION = "1"  # bump when the patched native/ changes: a new cache folder, so no stale kernels
+
+
+def warp_kernel_cache() -> Path:
+    """warp_maniskill's kernel cache for the CPU path, with the fixed ``native/`` headers (patch 7).
+
+    ``$DEFORMNET_WARP_CACHE`` or ``~/.cache/deformnet_envs/warp_maniskill-0.3.1-cpu-<fixes version>``.
+    """
+    import shutil
+
+    root = os.environ.get("DEFORMNET_WARP_CACHE")
+    cache = Path(root) if root else (Path.home() / ".cache" / "deformnet_envs"
+                                     / f"warp_maniskill-{WARP_VERSION}-cpu-{_FIXES_VERSION}")
+    native = cache / "native"
+    marker = native / ".deformnet_fixes"
+    if marker.is_file() and marker.read_text() == _FIXES_VERSION:
+        return cache
+    source = _warp_root() / "warp" / "native"
+    header = (source / "dense_volume.h").read_text()
+    if header.count(_DENSE_VOLUME_BUG) != 1:
+        raise UnsupportedVersion(f"{source / 'dense_volume.h'}: expected the CPU interpolation line "
+                                 f"{_DENSE_VOLUME_BUG!r} once (warp_maniskill {WARP_VERSION}), found it "
+                                 f"{header.count(_DENSE_VOLUME_BUG)} times")
+    tmp = cache / f"native.tmp{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    cache.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(source, tmp, ignore=shutil.ignore_patterns("*.o", "*.obj"))
+    (tmp / "dense_volume.h").write_text(header.replace(_DENSE_VOLUME_BUG, _DENSE_VOLUME_FIX))
+    (tmp / ".deformnet_fixes").write_text(_FIXES_VERSION)
+    shutil.rmtree(native, ignore_errors=True)
+    os.replace(tmp, native)
+    # Kernels built by an earlier copy of native/ must not be reused.
+    shutil.rmtree(cache / "bin", ignore_errors=True)
+    return cache
 
 
 def layer_dir() -> Path:
@@ -270,7 +319,17 @@ def apply_cpu_patches() -> None:
     import mpm.height_rasterizer as height_rasterizer
     from mani_skill2.envs.mpm import base_env, pinch_env, write_env
 
+    # Patch 7: kernels built against the fixed native/ (before wp.init() picks the cache folder).
+    import warp.build
+    import warp.config
+
+    cache = warp_kernel_cache()
+    if wp.context.runtime is not None and Path(warp.config.kernel_cache_dir or "") != cache:
+        raise RuntimeError("warp_maniskill was initialised before the CPU patches (its kernel cache is "
+                           f"{warp.config.kernel_cache_dir}): apply them first, in a fresh process")
+    warp.config.kernel_cache_dir = str(cache)
     wp.init()
+    warp.build.init_kernel_cache(str(cache))
     if "cpu" not in wp.get_devices():
         raise RuntimeError("warp_maniskill finds no host compiler (g++) for its CPU kernels: apt-get install g++")
 
