@@ -3,7 +3,7 @@
 These run only where mani-skill2 imports, i.e. inside ``.venv-maniskill2`` (``bash
 scripts/maniskill2_venv.sh``); the main suite runs this file there as a subprocess
 (``tests/test_maniskill2_backend.py::test_real_stepping_in_the_maniskill2_venv``). Each test takes a few
-steps only: one Pinch step is about 1.5 s and one Write step about 4.5 s on a shared 2-core machine.
+steps only: one Pinch step is about 1.5 s and one Write step about 4 s on a shared 2-core machine.
 """
 import importlib.util
 
@@ -124,14 +124,29 @@ def test_cuda_path_is_refused_here_naming_what_is_missing(level_dirs):
         ms2.ManiSkill2Env("Pinch", level_dirs["Pinch"], device="gpu")
 
 
-def test_write_steps_and_reports_its_iou(level_dirs):
+def test_write_stick_presses_into_the_clay_and_nothing_moves_without_contact(level_dirs):
     env = ms2.ManiSkill2Env("Write", level_dirs["Write"], cameras=ms2._default_cameras("Write", 2, 48))
     try:
         obs, info = env.reset(seed=0)
         _check_contract(env, obs, 2, 48, 48)
         assert obs["particles"].shape == (42 * 42 * 11, 3)
+        hand = [link for link in env.maniskill2_env.agent.robot.get_links() if link.name == "panda_hand"][0]
+        start_hand = hand.pose.p.copy()
+        # Zero action: the arm holds still, 13 cm above the clay, and the clay only settles (before the
+        # CPU dense-volume fix the hand read as in contact from there and was thrown across the scene).
         obs, reward, terminated, truncated, info = env.step(np.zeros(env.action_space.shape, np.float32))
+        assert np.abs(hand.pose.p - start_hand).max() < 5e-3 and not info["crashed"]
+        settled = obs["particles"].copy()
+        assert settled[:, 2].max() < 0.055 and np.abs(settled[:, :2]).max() < 0.106
+        # Down (+z in the end-effector frame, 4 cm a step): the stick tip reaches the clay top (5 cm)
+        # in the 4th step and then pushes particles aside and up.
+        down = np.zeros(env.action_space.shape, np.float32)
+        down[2] = 1.0
+        for _ in range(5):
+            obs, reward, terminated, truncated, info = env.step(down)
         _check_contract(env, obs, 2, 48, 48)
+        moved = np.linalg.norm(obs["particles"] - settled, axis=1) > 2e-3
+        assert moved.sum() > 500 and obs["particles"][:, 2].max() > settled[:, 2].max() + 1e-3
         assert np.isfinite(reward) and 0.0 <= info["iou"] <= 1.0 and not info["crashed"]
     finally:
         env.close()
