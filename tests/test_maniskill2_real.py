@@ -85,7 +85,7 @@ def test_pinch_fused_views_land_on_the_particles(pinch):
     assert mask.sum() > 2 * 100
     d = distance_mm(fused_particle_points(obs, mask), obs["particles"])
     # Surface points of 5 mm spheres lie up to 5 mm from their centres; a camera off by a pixel at 64 px
-    # would add about 3 mm (0.45 m away, 238 / 2 px focal length).
+    # would add about 4 mm (0.45 m away, focal length 119 px at 64 px).
     assert d["median_mm"] < 6.0 and d["mean_mm"] < 6.0, d
     # The goal twins through the same cameras, cropped to the goal's box.
     g = obs["goal_particles"]
