@@ -5,9 +5,10 @@
 #
 # Idempotent: every step checks first and does only what is missing. The README's ordinary setup does
 # not need any of this. Steps:
-#   1. apt (root or sudo; APT=0 skips it): libvulkan1, libvulkan-dev (the layer's headers), g++ and, from
+#   1. apt (root or sudo; APT=0 skips it): libvulkan1, libvulkan-dev (the layer's headers), g++,
+#      python3-venv and, from
 #      Debian's bookworm-backports suite (added to /etc/apt/sources.list.d when missing), Mesa >= 25's
-#      mesa-vulkan-drivers (lavapipe, software Vulkan). Debian 12's own Mesa 22.3 was not enough. Note:
+#      mesa-vulkan-drivers (lavapipe, software Vulkan; only 25.0.7 was tried with this setup; Debian 12's own 22.3 was reported insufficient, not re-tested). Note:
 #      pulling Mesa from backports also upgrades the machine's OpenGL Mesa libraries (libgl1-mesa-dri,
 #      libegl-mesa0, libglx-mesa0, libosmesa6, libgbm1, libdrm*) to the same 25.x.
 #   2. .venv-maniskill2 (CPython 3.11; sapien 2.2.2 has no wheels past 3.11), in this order:
@@ -40,7 +41,9 @@ say() { echo "[maniskill2_venv] $*"; }
 
 # -- 1. system packages ----------------------------------------------------------------------------------
 lavapipe_ok() {
-  # Mesa >= 25's lavapipe (the version measured to work) and the loader.
+  # Mesa >= 25's lavapipe (the version measured to work), the loader and headers, the compilers, and
+  # ensurepip for "python -m venv" (Debian's python3-venv).
+  "$PYTHON" -c 'import ensurepip' 2>/dev/null || return 1
   local v
   v=$(dpkg-query -W -f='${Version}' mesa-vulkan-drivers 2>/dev/null || true)
   [ -n "$v" ] && dpkg --compare-versions "$v" ge 25 && dpkg -s libvulkan1 >/dev/null 2>&1 \
@@ -58,12 +61,12 @@ if [ "${APT:-1}" = 1 ] && ! lavapipe_ok; then
     say "adding the bookworm-backports suite"
     echo 'deb http://deb.debian.org/debian bookworm-backports main' | $SUDO tee /etc/apt/sources.list.d/bookworm-backports.list >/dev/null
   fi
-  say "apt: libvulkan1 libvulkan-dev g++ gcc, mesa-vulkan-drivers from bookworm-backports"
+  say "apt: libvulkan1 libvulkan-dev g++ gcc python3-venv, mesa-vulkan-drivers from bookworm-backports"
   $SUDO apt-get update -q
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q libvulkan1 libvulkan-dev gcc g++
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q libvulkan1 libvulkan-dev gcc g++ python3-venv
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q -t bookworm-backports mesa-vulkan-drivers
 fi
-lavapipe_ok || { say "missing: Mesa >= 25 lavapipe, libvulkan1, libvulkan-dev, gcc or g++ (rerun with APT=1)" >&2; exit 1; }
+lavapipe_ok || { say "missing: Mesa >= 25 lavapipe, libvulkan1, libvulkan-dev, gcc, g++ or $PYTHON's ensurepip (python3-venv); rerun with APT=1" >&2; exit 1; }
 
 # -- 2. the venv ---------------------------------------------------------------------------------------------
 "$PYTHON" -c 'import sys; assert sys.version_info[:2] <= (3, 11), f"sapien 2.2.2 has wheels for CPython <= 3.11, got {sys.version}"'
@@ -124,15 +127,16 @@ if missing:
 print("[maniskill2_venv] requirements of the CPU path: all found")
 EOF
 if [ "${CHECK:-1}" = 1 ]; then
-  say "self-check: one real Pinch step (first run compiles warp's CPU kernels, about a minute)"
-  "$PY" -W ignore -m deformnet_envs.maniskill2_check --tasks Pinch --steps 1 --views 2 --resolution 64 \
+  say "self-check: two real Pinch steps (a first run compiles warp's CPU kernels in the first step)"
+  "$PY" -W ignore -m deformnet_envs.maniskill2_check --tasks Pinch --steps 2 --views 2 --resolution 64 \
     > "$VENV/self_check.json"
   "$PY" - "$VENV/self_check.json" <<'EOF'
 import json, sys
 r = json.load(open(sys.argv[1]))[0]
 assert r["finite"] and not r["crashed"], r
 d = r["fused_to_particles"]["mean_mm"]
-print(f"[maniskill2_venv] Pinch step: {r['step_s_mean']:.2f} s, fused points to particles {d:.1f} mm (mean)")
+steps = ", ".join(f"{t:.2f}" for t in r["step_s"])
+print(f"[maniskill2_venv] Pinch steps: {steps} s; fused points to the nearest particle: {d:.1f} mm (mean)")
 EOF
 fi
 say "ready in $(( $(date +%s) - START )) s: $VENV"

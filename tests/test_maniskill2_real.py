@@ -109,6 +109,10 @@ def test_bad_input_is_rejected_as_the_genesis_envs_reject_it(pinch, level_dirs):
         pinch.step(np.r_[2.0, np.zeros(n - 1)])
     with pytest.raises(TypeError, match="action: expected a numeric array, got str"):
         pinch.step("up")
+    import torch
+
+    obs, reward, *_ = pinch.step(torch.zeros(n))  # a tensor is accepted, as the Genesis envs accept it
+    assert np.isfinite(reward)
     with pytest.raises(ValueError, match=r"options\['level'\]: expected one of"):
         pinch.reset(options={"level": "nope.h5"})
     with pytest.raises(ValueError, match=r"options: unknown key\(s\) \['goal'\]"):

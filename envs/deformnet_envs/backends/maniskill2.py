@@ -21,7 +21,8 @@ Two paths, picked by ``device`` (no fallback from one to the other):
   kernels on the CPU through warp's host (g++) path, and SAPIEN renders on Mesa's lavapipe through the
   Vulkan layer ``VK_LAYER_DEFORMNET_hide_semaphore_fd`` (``scripts/vk_hide_semaphore_fd``). It needs
   ``mani_skill2 == 0.5.3`` and ``sapien == 2.2.2`` in their own venv, the Vulkan loader, lavapipe (Mesa
-  >= 25, Debian ``bookworm-backports``; Debian 12's own Mesa 22.3 was not enough), the layer built in the
+  25.0.7 from Debian ``bookworm-backports`` was used; Debian 12's own Mesa 22.3 was reported insufficient and
+  not re-tested), the layer built in the
   venv, and g++: ``bash scripts/maniskill2_venv.sh`` installs all of it.
 * ``device="cuda"``: mani-skill2 unchanged, as its authors run it (never run here). It needs an NVIDIA
   GPU with a CUDA driver, a Vulkan device SAPIEN accepts, and, on first use only, while
