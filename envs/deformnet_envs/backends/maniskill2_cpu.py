@@ -317,11 +317,11 @@ def apply_cpu_patches() -> None:
     build_cpu_warp()
 
     import mpm.height_rasterizer as height_rasterizer
-    from mani_skill2.envs.mpm import base_env, pinch_env, write_env
 
     # Patch 7: kernels built against the fixed native/ (before wp.init() picks the cache folder).
     import warp.build
     import warp.config
+    from mani_skill2.envs.mpm import base_env, pinch_env, write_env
 
     cache = warp_kernel_cache()
     if wp.context.runtime is not None and Path(warp.config.kernel_cache_dir or "") != cache:
