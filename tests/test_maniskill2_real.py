@@ -128,6 +128,16 @@ def test_cuda_path_is_refused_here_naming_what_is_missing(level_dirs):
         ms2.ManiSkill2Env("Pinch", level_dirs["Pinch"], device="gpu")
 
 
+def test_cpu_requirements_name_a_missing_vulkan_layer_and_the_setup(tmp_path, monkeypatch):
+    from deformnet_envs.backends import maniskill2_cpu
+
+    monkeypatch.setattr(maniskill2_cpu, "layer_dir", lambda: tmp_path)
+    missing = {r.name: r.detail for r in ms2.missing_requirements(device="cpu")}
+    assert set(missing) == {"vulkan-layer"}
+    assert "VK_LAYER_DEFORMNET_hide_semaphore_fd is not built" in missing["vulkan-layer"]
+    assert missing["vulkan-layer"].endswith(f"run {SETUP}")
+
+
 def test_write_stick_presses_into_the_clay_and_nothing_moves_without_contact(level_dirs):
     env = ms2.ManiSkill2Env("Write", level_dirs["Write"], cameras=ms2._default_cameras("Write", 2, 48))
     try:

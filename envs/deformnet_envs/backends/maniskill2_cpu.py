@@ -45,6 +45,11 @@ and only when asked (``ManiSkill2Env(device="cpu")``), exactly these things; not
    kernels include ``../native/builtin.h`` relative to the cache, so they pick it up; the installed files
    are not touched and the kernels built before the fix (warp's default cache) are not reused.
 
+Known and not patched: the fork's ``box_sdf_grad`` (``warp/sim/collide.py``, used for Write's walls) has no
+``return`` when two of its three box-face distances tie exactly, which g++ reports ("control reaches end
+of non-void function") and which is undefined behaviour in C++ (in CUDA as well); it needs an exact float
+tie inside a wall and was not seen to matter.
+
 Only mani-skill2 0.5.3 (and its bundled warp_maniskill 0.3.1) is patched; another version is refused
 (:class:`UnsupportedVersion`) since every patch replaces a function whose body was read in 0.5.3.
 """
