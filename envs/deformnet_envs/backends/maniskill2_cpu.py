@@ -5,7 +5,9 @@ mani-skill2 0.5.3's soft-body envs create their MPM model, simulator and every w
 particles into SAPIEN's renderer through CUDA pointers. warp itself runs the same kernels on the CPU (it
 compiles them with the host's ``g++``), and SAPIEN 2.2.2 renders on Mesa's lavapipe once the Vulkan layer
 of ``scripts/vk_hide_semaphore_fd`` is active. :func:`apply_cpu_patches` changes, in this process only
-and only when asked (``ManiSkill2Env(device="cpu")``), exactly these things; nothing on disk is edited:
+and only when asked (``ManiSkill2Env(device="cpu")``), exactly these things. No installed source file is
+edited: what is written is the CPU ``warp.so`` (where mani-skill2 writes its own, ``warp_maniskill/warp/bin``)
+and a kernel cache of our own (patch 7):
 
 1. ``warp.so`` without CUDA: ``MPMBaseEnv.__init__`` builds it through ``build_lib.build``, which calls
    ``find_cuda()`` and exits ("Cannot find CUDA toolkit") when there is no nvcc. :func:`build_cpu_warp`
@@ -13,6 +15,8 @@ and only when asked (``ManiSkill2Env(device="cpu")``), exactly these things; not
    fork defines only in CUDA source (``dense_volume_create_device`` / ``_destroy_device``, which
    ``wp.init()`` binds: "undefined symbol" otherwise) as stubs that abort if ever called
    (``maniskill2_cpu_warp_stubs.cpp``); ``scripts/maniskill2_venv.sh`` runs it once.
+   Before any of this, :func:`enable_vulkan_layer` sets ``VK_LAYER_PATH`` / ``VK_INSTANCE_LAYERS`` for the
+   layer that lets SAPIEN create its device on lavapipe (not a patch of mani-skill2).
 2. ``device="cuda"`` -> ``"cpu"``: the ``wp`` name of ``mani_skill2.envs.mpm.{base_env, pinch_env,
    write_env}`` and of ``mpm.height_rasterizer`` becomes a proxy of warp whose array constructors and
    ``launch`` map ``device="cuda"`` to ``"cpu"``; their ``MPMSimulator`` and ``MPMModelBuilder.finalize``
@@ -25,8 +29,8 @@ and only when asked (``ManiSkill2Env(device="cpu")``), exactly these things; not
    write positions, radii and colours into SAPIEN's vertex buffer through its CUDA pointer
    (``dl_vertices``, which needs CUDA interop, then ``memcpy2d_d2d``, a no-op without CUDA). They use
    ``VulkanParticleBody.set_attribute("position" / "scale" / "color", host array)`` instead.
-5. ``PinchEnv``'s chamfer distance is ``warp.distance.compute_chamfer_distance``, a kernel with CUDA
-   source only (no CPU body: the launch would do nothing). It is computed with ``scipy.spatial.cKDTree``
+5. ``PinchEnv``'s chamfer distance is ``warp.distance.compute_chamfer_distance``, a kernel written in
+   CUDA source only (``cuda_source``, shared memory and ``__syncthreads``; no CPU implementation). It is computed with ``scipy.spatial.cKDTree``
    into the same arrays (squared nearest distances and indices, what the CUDA kernel writes).
 
 6. warp's host allocator passes the byte count to ``alloc_host`` as it comes; the MPM grid's byte counts
