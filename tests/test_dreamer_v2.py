@@ -50,7 +50,7 @@ def test_the_goal_rides_through_imagination_unchanged_and_conditions_the_actor(t
 
     env = make_env(cfg, goal_split="train", seed=0)
     agent = dreamer_v2.DreamerV2Agent(cfg, 2, env.action_spec)
-    trainer = dreamer_v2._Trainer(cfg, agent, env.action_spec)
+    trainer = dreamer_v2.DreamerV2Trainer(cfg, agent, env.action_spec)
     n, g = 5, agent.goal_dim
     belief = torch.randn(n, agent.belief_dim)
     start = TensorDict({"state": torch.zeros(n, agent.state_dim), "belief": belief}, [n])

@@ -73,7 +73,7 @@ from deformnet_rl.checkpoint import rng_state, save_checkpoint, set_rng_state
 from deformnet_rl.modules import MultiViewCNNEncoder
 from deformnet_rl.modules.rssm import CategoricalRSSMPrior, RSSMPosteriorV3
 
-__all__ = ["DreamerV2Agent", "DreamerV2Policy", "GoalCarryingPrior", "GoalStrippingPosterior", "main",
+__all__ = ["DreamerV2Agent", "DreamerV2Policy", "DreamerV2Trainer", "GoalCarryingPrior", "GoalStrippingPosterior", "main",
            "validate_dreamer"]
 
 
@@ -334,8 +334,14 @@ def validate_dreamer(cfg: DictConfig) -> None:
         raise ValueError(f"dreamer.imagination_horizon: expected a positive integer or null, got {d.imagination_horizon!r}")
 
 
-class _Trainer:
-    """The three optimisers and one update of each (V2's order: world model, then actor, then critic)."""
+class DreamerV2Trainer:
+    """The three optimisers and one update of each (V2's order: world model, then actor, then critic).
+
+    :meth:`step` takes a ``(B, T)`` batch of whole trajectories (the keys of :class:`DreamerV2Agent`,
+    rewards unscaled) and returns the losses and the mean imagined return of the start states as floats.
+    Usable in a loop of one's own: ``trainer = DreamerV2Trainer(cfg, agent, env.action_spec)``, then
+    ``trainer.step(batch)`` per update and ``DreamerV2Policy(agent)`` to act.
+    """
 
     def __init__(self, cfg: DictConfig, agent: DreamerV2Agent, action_spec):
         d = cfg.dreamer
@@ -435,7 +441,7 @@ def main(cfg: DictConfig) -> dict:
     logger = make_logger(cfg, out)
     num_views = int(env.observation_spec["rgb"].shape[-4])
     agent = DreamerV2Agent(cfg, num_views, env.action_spec).to(cfg.device)
-    trainer = _Trainer(cfg, agent, env.action_spec)
+    trainer = DreamerV2Trainer(cfg, agent, env.action_spec)
     policy = DreamerV2Policy(agent)
     buffer = _make_buffer(cfg, out)
     steps = cfg.env.max_steps
