@@ -30,6 +30,11 @@ preset:
   name: ???
 
 env:
+  backend: genesis       # genesis | maniskill2: DeformNet/ManiSkill2-<Task>-v0 (mani-skill2 0.5.3, own venv:
+                         # bash scripts/maniskill2_venv.sh; pinch and write only). Its action is ManiSkill2's
+                         # Panda controller action (pd_ee_delta_pose), one control step per env step, not
+                         # the task's normalised primitive; its levels are generated into
+                         # output_dir/maniskill2_levels/<task>
   preset: cpu            # deformnet_envs size preset (views, resolution, particles)
   num_views: null        # null: the preset's
   resolution: null

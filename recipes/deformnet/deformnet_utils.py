@@ -61,6 +61,10 @@ __all__ = [
 CONFIG_DIR = Path(__file__).parent
 # Metrics the task envs put in `info` (deformnet_envs.env.DeformableEnv) and the recipe reads back.
 ENV_METRICS = ("chamfer_distance", "earth_movers_distance", "soft_iou", "d2cd")
+# env.backend: genesis (the DeformNet/<Task>-v0 envs) | maniskill2 (DeformNet/ManiSkill2-<Task>-v0, own venv).
+ENV_BACKENDS = ("genesis", "maniskill2")
+# Recipe task name -> the ManiSkill2 task it wraps (deformnet_envs.backends.maniskill2.TASKS).
+MANISKILL2_TASKS = {"pinch": "Pinch", "write": "Write"}
 # Entries never stored: the goal's views only serve its fused cloud, and the MPC policy's latent and
 # embeddings are recomputed from the stored clouds (refresh_embeddings). Depth is kept (it marks the object
 # pixels the NeRF is supervised on) and so are the particles (privileged: the true costs of relabeled goals
@@ -134,6 +138,7 @@ def validate_config(cfg: DictConfig) -> None:
         "dynamics.model": ("rssm", "ensemble"),
         "train_order": ("interleaved", "sequential"),
         "collect.backend": ("local", "ray"),
+        "env.backend": ENV_BACKENDS,
     }
     for key, allowed in choices.items():
         value = OmegaConf.select(cfg, key)
@@ -169,6 +174,12 @@ def validate_config(cfg: DictConfig) -> None:
     if cfg.dynamics.relabel_fraction + cfg.dynamics.future_relabel_fraction > 1:
         raise ValueError("dynamics.relabel_fraction + dynamics.future_relabel_fraction: expected at most 1, got "
                          f"{cfg.dynamics.relabel_fraction + cfg.dynamics.future_relabel_fraction}")
+    if cfg.env.backend == "maniskill2" and cfg.task.name not in MANISKILL2_TASKS:
+        raise ValueError(f"env.backend=maniskill2: task {cfg.task.name!r} is not wrapped for ManiSkill2; "
+                         f"expected task= one of {list(MANISKILL2_TASKS)}")
+    if cfg.env.backend == "maniskill2" and cfg.collect.rotation_augmentation:
+        raise ValueError("collect.rotation_augmentation=true: ManiSkill2's scene has no quarter-turn symmetry "
+                         "(its Panda stands on the -x side); set collect.rotation_augmentation=false")
     if cfg.dynamics.sequence_length > cfg.env.max_steps:
         raise ValueError(f"dynamics.sequence_length ({cfg.dynamics.sequence_length}) must not exceed "
                          f"env.max_steps ({cfg.env.max_steps}): slices are taken inside episodes")
@@ -221,16 +232,13 @@ def make_env(cfg: DictConfig, *, goal_split: str = "train", seed: int | None = N
         raise ImportError("the recipe needs the task suite: pip install -e '.[genesis]'") from err
     import gymnasium as gym
 
-    if cfg.task.env_id not in gym.registry:
-        known = sorted(k for k in gym.registry if k.startswith("DeformNet/"))
-        raise ValueError(f"task.env_id: {cfg.task.env_id!r} is not registered; available: {known}")
-    kwargs = dict(preset=cfg.env.preset, randomize_lighting=cfg.env.randomize_lighting, goal_split=goal_split,
-                  max_steps=cfg.env.max_steps, device=cfg.env.sim_device)
-    if cfg.env.num_views is not None:
-        kwargs["num_views"] = cfg.env.num_views
-    if cfg.env.resolution is not None:
-        kwargs["resolution"] = cfg.env.resolution
-    base = GymEnv(cfg.task.env_id, **kwargs)
+    if cfg.env.backend not in ENV_BACKENDS:
+        raise ValueError(f"env.backend: expected one of {list(ENV_BACKENDS)}, got {cfg.env.backend!r}")
+    if cfg.env.backend == "maniskill2":
+        env_id, kwargs = _maniskill2_env_args(cfg, goal_split)
+        base = GymEnv(env_id, **kwargs)
+    else:
+        base = _genesis_gym_env(cfg, goal_split, gym)
     base.set_info_dict_reader(EnvMetricsReader())
     env = TransformedEnv(
         base,
@@ -242,6 +250,52 @@ def make_env(cfg: DictConfig, *, goal_split: str = "train", seed: int | None = N
     if seed is not None:
         env.set_seed(seed)
     return env
+
+
+def maniskill2_level_dir(cfg: DictConfig) -> Path:
+    """``output_dir/maniskill2_levels/<task>``: the ManiSkill2 levels (``deformnet_envs.maniskill2_levels``'s
+    default goals) the recipe runs on, written there on first use."""
+    from deformnet_envs import maniskill2_levels
+
+    folder = Path(cfg.output_dir) / "maniskill2_levels" / cfg.task.name
+    if not any(folder.glob("*.h5")):
+        folder.mkdir(parents=True, exist_ok=True)
+        make = (maniskill2_levels.generate_pinch_levels if cfg.task.name == "pinch"
+                else maniskill2_levels.generate_write_levels)
+        make(folder)
+    return folder
+
+
+def _maniskill2_env_args(cfg: DictConfig, goal_split: str):
+    """``(env_id, kwargs)`` of ``DeformNet/ManiSkill2-<Task>-v0`` for the recipe: the task's cost as reward
+    (as the Genesis envs), ``env.max_steps`` controller steps per episode, the preset's views."""
+    from deformnet_envs.tasks.base import PRESETS
+
+    if cfg.task.name not in MANISKILL2_TASKS:
+        raise ValueError(f"env.backend=maniskill2: task {cfg.task.name!r} is not wrapped for ManiSkill2; "
+                         f"expected task= one of {list(MANISKILL2_TASKS)}")
+    if cfg.env.sim_device not in ("cpu", "cuda"):
+        raise ValueError(f"env.sim_device: ManiSkill2 expects 'cpu' or 'cuda', got {cfg.env.sim_device!r}")
+    preset = PRESETS[cfg.env.preset]
+    env_id = f"DeformNet/ManiSkill2-{MANISKILL2_TASKS[cfg.task.name]}-v0"
+    kwargs = dict(level_dir=str(maniskill2_level_dir(cfg)), goal_split=goal_split, max_steps=cfg.env.max_steps,
+                  reward_mode="cost", device=cfg.env.sim_device,
+                  num_views=cfg.env.num_views if cfg.env.num_views is not None else preset.num_views,
+                  resolution=cfg.env.resolution if cfg.env.resolution is not None else preset.resolution)
+    return env_id, kwargs
+
+
+def _genesis_gym_env(cfg: DictConfig, goal_split: str, gym) -> GymEnv:
+    if cfg.task.env_id not in gym.registry:
+        known = sorted(k for k in gym.registry if k.startswith("DeformNet/"))
+        raise ValueError(f"task.env_id: {cfg.task.env_id!r} is not registered; available: {known}")
+    kwargs = dict(preset=cfg.env.preset, randomize_lighting=cfg.env.randomize_lighting, goal_split=goal_split,
+                  max_steps=cfg.env.max_steps, device=cfg.env.sim_device)
+    if cfg.env.num_views is not None:
+        kwargs["num_views"] = cfg.env.num_views
+    if cfg.env.resolution is not None:
+        kwargs["resolution"] = cfg.env.resolution
+    return GymEnv(cfg.task.env_id, **kwargs)
 
 
 def unwrapped_env(env):

@@ -85,6 +85,7 @@ __all__ = [
     "sapien_intrinsics",
     "sapien_intrinsics_to_opencv",
     "sapien_pose_to_opencv",
+    "split_levels",
 ]
 
 MANISKILL2_VERSION = "0.5.3"
@@ -93,6 +94,14 @@ DEVICES = ("cpu", "cuda")
 SETUP = "bash scripts/maniskill2_venv.sh"
 MAX_NVCC_MAJOR = 12
 TASKS = ("Pinch", "Write")
+GOAL_SPLITS = ("train", "test", "all")
+# Our reward modes: ManiSkill2's own ("dense", "normalized_dense", "sparse") or "cost": -(the task's cost),
+# the Genesis envs' reward (Chamfer distance to the goal in metres for Pinch, 1 - SIoU for Write).
+REWARD_MODES = ("dense", "normalized_dense", "sparse", "cost")
+# Metrics put in ``info`` as the Genesis envs do (deformnet_envs.env.DeformableEnv).
+_EMD_POINTS = 1024
+_SIOU_RESOLUTION = 32
+_SIOU_PAD = 0.01  # metres around every level's start and goal particles
 # mani-skill2's registrations (pinch_env.py, write_env.py); the env is built directly, not by gym.make.
 _MAX_EPISODE_STEPS = {"Pinch": 300, "Write": 200}
 
@@ -443,10 +452,33 @@ def _adapted_class(task: str, cameras: Sequence[CameraSpec]):
 
 
 def _level_particle_count(path: Path, task: str) -> int:
+    return int(_level_goal_particles(path, task).shape[0])
+
+
+def _level_goal_particles(path: Path, task: str) -> np.ndarray:
     import h5py
 
     with h5py.File(path, "r") as f:
-        return int((f["end_state/mpm/x"] if task == "Pinch" else f["goal"]).shape[0])
+        return np.asarray(f["end_state/mpm/x"] if task == "Pinch" else f["goal"], dtype=np.float32).reshape(-1, 3)
+
+
+def _level_initial_particles(path: Path) -> np.ndarray | None:
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return np.asarray(f["init_state/mpm/x"], dtype=np.float32).reshape(-1, 3) if "init_state/mpm/x" in f else None
+
+
+def split_levels(levels: Sequence[str], split: str) -> tuple[str, ...]:
+    """The goal split of a level folder: ``"test"`` is every fourth level from the second (names sorted),
+    ``"train"`` the rest, ``"all"`` every level (the Genesis tasks' ``split_goal_names`` contract)."""
+    if split not in GOAL_SPLITS:
+        raise ValueError(f"goal_split: expected one of {GOAL_SPLITS}, got {split!r}")
+    names = sorted(levels)
+    test = names[1::4]
+    if split == "all":
+        return tuple(names)
+    return tuple(test) if split == "test" else tuple(n for n in names if n not in test)
 
 
 class ManiSkill2Env(gym.Env):
@@ -460,8 +492,12 @@ class ManiSkill2Env(gym.Env):
         num_views: views of the default ring.
         resolution: square side of the default ring's images, pixels.
         control_mode: a ManiSkill2 Panda controller (``"pd_ee_delta_pose"`` by default).
-        reward_mode: ManiSkill2's reward (``"dense"`` by default).
+        reward_mode: ManiSkill2's reward (``"dense"`` by default), or ``"cost"``: minus the task's cost as
+            the Genesis envs reward (Pinch: Chamfer distance to the goal, metres; Write: ``1 - soft_iou``).
         max_episode_steps: truncation (default: ManiSkill2's registration, 300 for Pinch, 200 for Write).
+        max_steps: the Genesis envs' name for ``max_episode_steps`` (give one of the two).
+        goal_split: ``"all"`` (default), ``"train"`` or ``"test"``: the levels episodes are drawn from
+            (:func:`split_levels`).
         check_device: probe the renderer (and, for ``"cuda"``, the CUDA toolchain) before building.
         device: ``"cpu"`` (mani-skill2 patched at run time, :mod:`~deformnet_envs.backends.maniskill2_cpu`)
             or ``"cuda"`` (mani-skill2 unchanged).
@@ -473,7 +509,14 @@ class ManiSkill2Env(gym.Env):
     ``intrinsics (V, 3, 3)``, ``extrinsics (V, 4, 4)``, ``particles (P, 3)``, ``goal_rgb``,
     ``goal_depth``, ``goal_particles (P, 3)``. The goal views show the goal particles with the robot where
     it starts. ``info`` holds ManiSkill2's evaluation (``success``, and ``progress`` or ``iou``),
-    ``level`` and, after a step, ``crashed``.
+    ``level`` (also as ``goal``), the Genesis envs' metrics against the goal particles
+    (``chamfer_distance``, ``earth_movers_distance`` on a fixed subsample of 1,024 particles, ``soft_iou``
+    on a 32^3 grid over every level's particles padded by 1 cm, ``d2cd``, ``cost``), ``unstable``
+    (ManiSkill2's ``crashed``) and, after a step, ``crashed``.
+
+    Seeding: ``reset(seed=s)`` draws the level from the split and ManiSkill2's episode seed from ``s``, so
+    the same seed gives the same level (start and goal) and the same robot start; later unseeded resets
+    continue that stream.
 
     Examples:
         >>> from deformnet_envs.backends.maniskill2 import ManiSkill2Env  # doctest: +SKIP
@@ -499,9 +542,20 @@ class ManiSkill2Env(gym.Env):
         max_episode_steps: int | None = None,
         check_device: bool = True,
         device: str = "cpu",
+        max_steps: int | None = None,
+        goal_split: str = "all",
     ):
         if task not in TASKS:
             raise ValueError(f"task: expected one of {TASKS}, got {task!r}")
+        if reward_mode not in REWARD_MODES:
+            raise ValueError(f"reward_mode: expected one of {REWARD_MODES}, got {reward_mode!r}")
+        if max_steps is not None and max_episode_steps is not None:
+            raise ValueError("give max_steps or max_episode_steps, not both")
+        max_episode_steps = max_steps if max_steps is not None else max_episode_steps
+        if max_episode_steps is not None and (not isinstance(max_episode_steps, int) or max_episode_steps < 1):
+            raise ValueError(f"max_steps: expected a positive integer, got {max_episode_steps!r}")
+        if goal_split not in GOAL_SPLITS:
+            raise ValueError(f"goal_split: expected one of {GOAL_SPLITS}, got {goal_split!r}")
         if device not in DEVICES:
             raise ValueError(f"device: expected one of {DEVICES}, got {device!r}")
         require_maniskill2(check_device, device)
@@ -521,6 +575,20 @@ class ManiSkill2Env(gym.Env):
         if len(set(counts.values())) != 1:
             raise ValueError(f"level_dir: levels differ in particle count: {counts}")
         P = next(iter(counts.values()))
+        self.goal_split = goal_split
+        self._split_levels = split_levels(self._levels, goal_split)
+        if not self._split_levels:
+            raise ValueError(f"goal_split={goal_split!r}: no level of {str(level_dir)!r} falls in it "
+                             f"(levels: {self._levels}; the test split is every fourth from the second)")
+        self._goal_x = {name: _level_goal_particles(level_dir / name, task) for name in self._levels}
+        pts = [*self._goal_x.values()]
+        pts += [x for x in (_level_initial_particles(level_dir / n) for n in self._levels) if x is not None]
+        allp = np.concatenate(pts)
+        self._siou_bounds = (tuple((allp.min(0) - _SIOU_PAD).tolist()), tuple((allp.max(0) + _SIOU_PAD).tolist()))
+        self._emd_index = np.sort(np.random.default_rng(0).permutation(P)[: min(P, _EMD_POINTS)])
+        self._goal_self_iou: dict[str, float] = {}
+        self._goal_views_cache: dict[str, dict[str, np.ndarray]] = {}
+        self.reward_mode = reward_mode
         self.task = task
         self.level_dir = level_dir
         self.cameras = tuple(cameras) if cameras is not None else _default_cameras(task, num_views, resolution)
@@ -529,8 +597,10 @@ class ManiSkill2Env(gym.Env):
         self.max_episode_steps = int(max_episode_steps or _MAX_EPISODE_STEPS[task])
         cls = _adapted_class(task, self.cameras)
         # ManiSkill2 joins level_dir onto its asset folder; an absolute path replaces it (pathlib).
-        self._env = cls(obs_mode="image", control_mode=control_mode, reward_mode=reward_mode,
-                        level_dir=str(level_dir))
+        ms2_reward = "dense" if reward_mode == "cost" else reward_mode
+        self._make_env = lambda: cls(obs_mode="image", control_mode=control_mode, reward_mode=ms2_reward,
+                                     level_dir=str(level_dir))
+        self._env = self._make_env()
         self._uids = [f"view_{i}" for i in range(len(self.cameras))]
         self.action_space = self._env.action_space
         V = len(self.cameras)
@@ -549,16 +619,58 @@ class ManiSkill2Env(gym.Env):
             "goal_particles": box(-np.inf, np.inf, (P, 3)),
         })
         self._goal: dict[str, np.ndarray] | None = None
+        self._level: str | None = None
+        self._K = self._T = None
         self._steps = 0
 
     @property
     def maniskill2_env(self):
         """The ManiSkill2 env (our adapted subclass of ``PinchEnv`` / ``WriteEnv``)."""
-        return self._env
+        return self._ensure_env()
 
     @property
     def levels(self) -> tuple[str, ...]:
         return tuple(self._levels)
+
+    @property
+    def max_steps(self) -> int:
+        return self.max_episode_steps
+
+    # -- goals (the Genesis envs' interface the recipe uses: rungs.goal_set, rungs.true_costs) -------------
+    def split_goal_names(self, split: str) -> tuple[str, ...]:
+        """Level (goal) names of split ``"train"``, ``"test"`` or ``"all"`` (:func:`split_levels`)."""
+        return split_levels(self._levels, split)
+
+    def goal_cost(self, particles, name: str) -> float:
+        """The task's cost (the negative ``"cost"`` reward) of ``particles (P, 3)`` against level ``name``."""
+        if name not in self._goal_x:
+            raise ValueError(f"goal: expected one of {self._levels}, got {name!r}")
+        return float(self._metrics(np.asarray(particles, dtype=np.float32), name)["cost"])
+
+    def goal_views(self, name: str) -> dict[str, np.ndarray]:
+        """Level ``name``'s goal ``rgb``, ``depth``, ``particles`` and the cameras' ``intrinsics`` /
+        ``extrinsics``. Rendering another level's goal loads that level: call it between episodes (the
+        episode in progress, if any, ends: ``step`` then asks for a ``reset``)."""
+        if name not in self._goal_x:
+            raise ValueError(f"goal: expected one of {self._levels}, got {name!r}")
+        if name not in self._goal_views_cache:
+            if name != self._level:
+                self._ensure_env()
+                self._env.reset(seed=0, options={"level_file": name})
+                raw = self._env.get_obs()
+                self._goal = None
+                self._level = None
+                params = raw["camera_param"]
+                self._K = np.stack([sapien_intrinsics_to_opencv(params[u]["intrinsic_cv"]) for u in self._uids])
+                self._T = np.stack([opengl_model_to_opencv(params[u]["cam2world_gl"]) for u in self._uids])
+                views = self._render_goal()
+            else:
+                views = self._goal
+            self._goal_views_cache[name] = {k: v.copy() for k, v in views.items()}
+        out = {k: v.copy() for k, v in self._goal_views_cache[name].items()}
+        out["intrinsics"] = np.asarray(self._K, dtype=np.float32).copy()
+        out["extrinsics"] = np.asarray(self._T, dtype=np.float32).copy()
+        return out
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Start an episode on a level (``options={"level": "<file>.h5"}``, else a seeded random one)."""
@@ -568,17 +680,29 @@ class ManiSkill2Env(gym.Env):
         if options:
             raise ValueError(f"options: unknown key(s) {sorted(options)}; expected only 'level'")
         if level is None:
-            level = self._levels[int(self.np_random.integers(len(self._levels)))]
+            level = self._split_levels[int(self.np_random.integers(len(self._split_levels)))]
         elif level not in self._levels:
             raise ValueError(f"options['level']: expected one of {self._levels}, got {level!r}")
-        raw, info = self._env.reset(seed=seed, options={"level_file": level})
+        self._ensure_env()
+        # ManiSkill2's episode seed (its robot start) from ours: a seed gives one start, unseeded resets
+        # continue the stream.
+        episode_seed = int(self.np_random.integers(2**31 - 1))
+        raw, info = self._env.reset(seed=episode_seed, options={"level_file": level})
+        self._level = level
         self._goal = self._render_goal()
+        self._goal_views_cache.setdefault(level, {k: v.copy() for k, v in self._goal.items()})
         # The goal render left the camera textures on the goal: observe the start again.
         raw = self._env.get_obs()
         self._steps = 0
+        obs = self._convert(raw)
         info = dict(info)
-        info["level"] = level
-        return self._convert(raw), info
+        info.update(self._metrics(obs["particles"], level))
+        if "success" not in info:  # ManiSkill2's reset reports no evaluation: evaluate the start
+            if self.task == "Pinch":
+                self._env._chamfer_dist = None  # PinchEnv caches its Chamfer distance per step, set in step()
+            info["success"] = bool(self._env.evaluate()["success"])
+        info.update(level=level, goal=level, unstable=False)
+        return obs, info
 
     def step(self, action):
         if self._goal is None:
@@ -587,12 +711,46 @@ class ManiSkill2Env(gym.Env):
         raw, reward, terminated, truncated, info = self._env.step(a)
         self._steps += 1
         truncated = bool(truncated) or self._steps >= self.max_episode_steps
-        return self._convert(raw), float(reward), bool(terminated), truncated, dict(info)
+        obs = self._convert(raw)
+        info = dict(info)
+        info.update(self._metrics(obs["particles"], self._level))
+        info.update(level=self._level, goal=self._level, unstable=bool(info.get("crashed", False)))
+        if self.reward_mode == "cost":
+            reward = -info["cost"]
+        return obs, float(reward), bool(terminated), truncated, info
 
     def close(self) -> None:
-        self._env.close()
+        """Free ManiSkill2's scene. A later ``reset`` builds it again (TorchRL's ``Collector`` closes its env
+        once its frames are collected, and the recipe goes on using that env)."""
+        if self._env is not None:
+            self._env.close()
+            self._env = None
+        self._goal = None
+        self._level = None
+
+    def _ensure_env(self):
+        if self._env is None:
+            self._env = self._make_env()
+        return self._env
 
     # -- internals ------------------------------------------------------------------------------------
+    def _metrics(self, particles: np.ndarray, level: str) -> dict[str, Any]:
+        """The Genesis envs' metrics (``deformnet_envs.env.DeformableEnv._metrics``) against level's goal."""
+        import torch
+
+        from deformnet_rl.metrics import chamfer_distance, d2cd, earth_movers_distance, soft_iou
+
+        x = torch.from_numpy(np.asarray(particles, dtype=np.float32))
+        y = torch.from_numpy(self._goal_x[level])
+        m = {
+            "chamfer_distance": float(chamfer_distance(x, y)),
+            "earth_movers_distance": float(earth_movers_distance(x[self._emd_index], y[self._emd_index])),
+            "soft_iou": float(soft_iou(x, y, self._siou_bounds, _SIOU_RESOLUTION)),
+            "d2cd": float(d2cd(x, y)),
+        }
+        m["cost"] = m["chamfer_distance"] if self.task == "Pinch" else 1.0 - m["soft_iou"]
+        return m
+
     def _check_action(self, action) -> np.ndarray:
         """The Genesis envs' checks and messages: numeric, the right shape, finite, within the bounds."""
         if type(action).__module__.startswith("torch"):
@@ -651,6 +809,7 @@ class ManiSkill2Env(gym.Env):
         K = np.stack([sapien_intrinsics_to_opencv(params[u]["intrinsic_cv"]) for u in self._uids])
         T = np.stack([opengl_model_to_opencv(params[u]["cam2world_gl"]) for u in self._uids])
         particles = np.asarray(self._env.get_mpm_state()["x"], dtype=np.float32)
+        self._K, self._T = K, T
         return {
             "rgb": rgb,
             "depth": depth,
