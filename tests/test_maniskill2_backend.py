@@ -414,6 +414,21 @@ def test_real_stepping_in_the_maniskill2_venv():
     assert " passed" in run.stdout and "skipped" not in run.stdout.splitlines()[-1], tail
 
 
+@pytest.mark.maniskill2
+@pytest.mark.skipif(not _MS2_PYTHON.is_file() and importlib.util.find_spec("mani_skill2") is None,
+                    reason="no .venv-maniskill2: create it with bash scripts/maniskill2_venv.sh")
+def test_recipe_on_maniskill2_in_its_venv():
+    # env.backend=maniskill2 end to end (tests/test_maniskill2_recipe.py), in the ManiSkill2 venv.
+    python = sys.executable if importlib.util.find_spec("mani_skill2") is not None else str(_MS2_PYTHON)
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTEST_", "VIRTUAL_ENV"))}
+    run = subprocess.run([python, "-W", "ignore", "-m", "pytest", "-q", "-m", "maniskill2", "-p", "no:cacheprovider",
+                          str(_ROOT / "tests" / "test_maniskill2_recipe.py")],
+                         cwd=_ROOT, env=env, capture_output=True, text=True, timeout=1200)
+    tail = (run.stdout + run.stderr)[-3000:]
+    assert run.returncode == 0, tail
+    assert " passed" in run.stdout and "skipped" not in run.stdout.splitlines()[-1], tail
+
+
 _OK_CUDA, _WHY_CUDA = ms2.maniskill2_available(check_device=bool(importlib.util.find_spec("sapien")), device="cuda")
 
 

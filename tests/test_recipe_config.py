@@ -104,3 +104,35 @@ def test_a_ray_address_that_does_not_answer_stops_before_any_work(tmp_path):
     with pytest.raises(ValueError, match=rf"collect.ray.address='127.0.0.1:{port}': nothing answers there.*ray start --head"):
         check_ray_backend(cfg)
     assert not list(tmp_path.iterdir())
+
+
+def test_env_backend_defaults_to_genesis_and_maniskill2_validates_for_pinch_and_write():
+    assert _compose([]).env.backend == "genesis"
+    for task in ("pinch", "write"):
+        validate_config(_compose([f"task={task}", "env.backend=maniskill2", "collect.rotation_augmentation=false"]))
+
+
+def test_an_unknown_env_backend_is_named_with_the_choices():
+    with pytest.raises(ValueError, match=r"^env.backend: expected one of \['genesis', 'maniskill2'\], got 'mujoco'$"):
+        validate_config(_compose(["env.backend=mujoco"]))
+
+
+@pytest.mark.parametrize("task", ["poke", "push", "pile", "transport", "synthetic_poke"])
+def test_maniskill2_backend_refuses_a_task_it_does_not_wrap(task):
+    cfg = _compose([f"task={task}", "env.backend=maniskill2", "collect.rotation_augmentation=false"])
+    with pytest.raises(ValueError, match=rf"^env.backend=maniskill2: task '{task}' is not wrapped for ManiSkill2; "
+                                         r"expected task= one of \['pinch', 'write'\]$"):
+        validate_config(cfg)
+
+
+def test_maniskill2_backend_refuses_rotation_augmentation():
+    with pytest.raises(ValueError, match="ManiSkill2's scene has no quarter-turn symmetry"):
+        validate_config(_compose(["task=pinch", "env.backend=maniskill2"]))
+
+
+def test_make_env_stops_on_an_unknown_backend_before_building_anything():
+    from deformnet_recipes.deformnet.deformnet_utils import make_env
+
+    cfg = _compose(["env.backend=mujoco"])
+    with pytest.raises(ValueError, match=r"env.backend: expected one of \['genesis', 'maniskill2'\]"):
+        make_env(cfg)
