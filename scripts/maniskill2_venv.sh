@@ -18,7 +18,8 @@
 #      --no-deps (with their deps resolved, pip trades torch 2.13.0 for torch 2.12.1+cu130, because torch
 #      2.13.0 declares setuptools>=77.0.3 against setuptools<70; at run time they work with numpy 1.23.5),
 #      plus their small deps pyvers, hoptorch, cloudpickle, packaging; then this project with --no-deps
-#      (its own deps would pull numpy 2).
+#      (its own deps would pull numpy 2); then the recipe's packages (hydra-core, omegaconf, tqdm,
+#      matplotlib, POT, open3d-cpu) under a constraints file that holds torch and numpy where they are.
 #   3. the Vulkan layer VK_LAYER_DEFORMNET_hide_semaphore_fd (scripts/vk_hide_semaphore_fd/), built with
 #      gcc into .venv-maniskill2/vk_layer/: SAPIEN 2.2.2 asks vkCreateDevice for
 #      VK_KHR_external_semaphore_fd, which lavapipe lacks; the layer drops it. The backend enables it
@@ -94,6 +95,15 @@ fi
 if ! have torchrl==0.15.0 tensordict==0.15.7 pyvers hoptorch cloudpickle packaging; then
   "${PIP[@]}" install -q --no-deps "torchrl==0.15.0" "tensordict==0.15.7" "pyvers>=0.2.3,<0.3" "hoptorch>=0.1.4" \
     cloudpickle packaging
+fi
+# The recipe's own packages (deformnet-rl train ... env.backend=maniskill2), held to this torch and numpy by
+# a constraints file: hydra-core, omegaconf, tqdm, matplotlib, POT, open3d-cpu (the clouds' farthest-point
+# sampling). wandb is left out: use logger.backend=csv.
+if ! have hydra-core omegaconf tqdm matplotlib POT open3d-cpu; then
+  CONSTRAINTS=$(mktemp)
+  "$PY" -c 'import numpy, torch; print(f"torch=={torch.__version__.split(chr(43))[0]}\nnumpy=={numpy.__version__}")' > "$CONSTRAINTS"
+  "${PIP[@]}" install -q -c "$CONSTRAINTS" hydra-core omegaconf tqdm matplotlib POT open3d-cpu
+  rm -f "$CONSTRAINTS"
 fi
 if ! "$PY" -c 'import deformnet_envs, deformnet_rl' 2>/dev/null; then "${PIP[@]}" install -q --no-deps -e .; fi
 # Nothing above may have moved torch off the CPU wheel.
