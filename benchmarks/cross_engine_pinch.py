@@ -94,8 +94,6 @@ def _wrap_half_turn(a: float) -> float:
 def run_maniskill2(action, out: Path, seed: int, max_steps_per_phase: int) -> None:
     import tempfile
 
-    from scipy.spatial.transform import Rotation
-
     from deformnet_envs import maniskill2_levels as levels
     from deformnet_envs.backends import maniskill2 as ms2
     from deformnet_envs.backends import maniskill2_cpu
