@@ -514,9 +514,9 @@ class ManiSkill2Env(gym.Env):
     on a 32^3 grid over every level's particles padded by 1 cm, ``d2cd``, ``cost``), ``unstable``
     (ManiSkill2's ``crashed``) and, after a step, ``crashed``.
 
-    Seeding: ``reset(seed=s)`` draws the level from the split and ManiSkill2's episode seed from ``s``, so
-    the same seed gives the same level (start and goal) and the same robot start; later unseeded resets
-    continue that stream.
+    Seeding: ``reset(seed=s)`` draws the level from the split with ``s`` and passes ``s`` to ManiSkill2 as
+    its episode seed, so the same seed gives the same level (start and goal) and the same robot start;
+    an unseeded reset draws both from the stream the last seed started.
 
     Examples:
         >>> from deformnet_envs.backends.maniskill2 import ManiSkill2Env  # doctest: +SKIP
@@ -686,7 +686,7 @@ class ManiSkill2Env(gym.Env):
         self._ensure_env()
         # ManiSkill2's episode seed (its robot start) from ours: a seed gives one start, unseeded resets
         # continue the stream.
-        episode_seed = int(self.np_random.integers(2**31 - 1))
+        episode_seed = int(seed) if seed is not None else int(self.np_random.integers(2**31 - 1))
         raw, info = self._env.reset(seed=episode_seed, options={"level_file": level})
         self._level = level
         self._goal = self._render_goal()
@@ -698,8 +698,10 @@ class ManiSkill2Env(gym.Env):
         info = dict(info)
         info.update(self._metrics(obs["particles"], level))
         if "success" not in info:  # ManiSkill2's reset reports no evaluation: evaluate the start
-            if self.task == "Pinch":
-                self._env._chamfer_dist = None  # PinchEnv caches its Chamfer distance per step, set in step()
+            # Both tasks cache their evaluation per step (PinchEnv._chamfer_dist, WriteEnv._iou), cleared in
+            # step(): clear it for the start state.
+            self._env._chamfer_dist = None
+            self._env._iou = None
             info["success"] = bool(self._env.evaluate()["success"])
         info.update(level=level, goal=level, unstable=False)
         return obs, info
