@@ -52,7 +52,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 # This worktree's packages first (an interpreter may have another checkout installed editable).
 sys.path[:0] = [str(ROOT / "envs"), str(ROOT)]
-GENESIS_PYTHON = os.environ.get("DEFORMNET_GENESIS_PYTHON", "/work/main/.venv/bin/python")
+GENESIS_PYTHON = os.environ.get("DEFORMNET_GENESIS_PYTHON", str(ROOT / ".venv" / "bin" / "python"))
 MANISKILL2_PYTHON = os.environ.get("DEFORMNET_MANISKILL2_PYTHON", str(ROOT / ".venv-maniskill2" / "bin" / "python"))
 DEFAULT_ACTION = (0.0, 0.0, -1.0, 0.0, -0.5)  # Pinch's slab_x goal: centre, 5 mm high, yaw 0, 16 mm gap
 
