@@ -50,7 +50,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-# This worktree's packages first (an interpreter may have another checkout installed editable).
+# This checkout's packages first (an interpreter may have another checkout installed editable).
 sys.path[:0] = [str(ROOT / "envs"), str(ROOT)]
 GENESIS_PYTHON = os.environ.get("DEFORMNET_GENESIS_PYTHON", str(ROOT / ".venv" / "bin" / "python"))
 MANISKILL2_PYTHON = os.environ.get("DEFORMNET_MANISKILL2_PYTHON", str(ROOT / ".venv-maniskill2" / "bin" / "python"))
