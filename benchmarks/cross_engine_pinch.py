@@ -2,7 +2,7 @@
 
 Why two processes: Genesis (genesis-world 1.4.5, the main ``.venv``) needs numpy >= 2 while mani-skill2 0.5.3
 and sapien 2.2.2 (``.venv-maniskill2``) need numpy < 1.24; no numpy satisfies both, so one interpreter cannot
-import both engines. The script runs each half as a subprocess in its own venv (this worktree's code on
+import both engines. The script runs each half as a subprocess in its own venv (this checkout's code on
 ``PYTHONPATH``), each writes its particles to an ``.npz``, and the comparison reads both.
 
 The primitive is Pinch's normalised action ``{x, y, z, r_z, d_g}`` (``deformnet_envs.tasks.pinch``):
@@ -31,7 +31,7 @@ Step times: Genesis's is one ``env.step`` (the whole primitive, then its 4-view 
 ``info["sim_seconds"]`` (the primitive's substeps alone); ManiSkill2's is the mean control step of the
 scripted sequence with ``obs_mode="none"`` (simulation only, no cameras), and the sequence's total.
 
-Usage (from the worktree root; the two venvs as set up by ``make setup`` and ``bash scripts/maniskill2_venv.sh``)::
+Usage (from the repository root; the two venvs as set up by ``make setup`` and ``bash scripts/maniskill2_venv.sh``)::
 
     python benchmarks/cross_engine_pinch.py --out results/cross_engine_pinch
     python benchmarks/cross_engine_pinch.py --action 0 0 -1 0 -0.5   # the default: Pinch's slab_x goal
