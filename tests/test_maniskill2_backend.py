@@ -399,34 +399,34 @@ _ROOT = Path(__file__).resolve().parents[1]
 _MS2_PYTHON = _ROOT / ".venv-maniskill2" / "bin" / "python"
 
 
-@pytest.mark.maniskill2
-@pytest.mark.skipif(not _MS2_PYTHON.is_file() and importlib.util.find_spec("mani_skill2") is None,
-                    reason="no .venv-maniskill2: create it with bash scripts/maniskill2_venv.sh")
-def test_real_stepping_in_the_maniskill2_venv():
-    # mani-skill2 is not importable in the main venv (numpy < 1.24): its own interpreter runs the tests.
+def _run_in_maniskill2_venv(test_file: str, timeout: int) -> None:
+    """Run ``tests/<test_file>`` (marker maniskill2) with the interpreter that imports mani-skill2 and assert
+    that its tests passed: mani-skill2 is not importable in the main venv (numpy < 1.24)."""
     python = sys.executable if importlib.util.find_spec("mani_skill2") is not None else str(_MS2_PYTHON)
     env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTEST_", "VIRTUAL_ENV"))}
     run = subprocess.run([python, "-W", "ignore", "-m", "pytest", "-q", "-m", "maniskill2", "-p", "no:cacheprovider",
-                          str(_ROOT / "tests" / "test_maniskill2_real.py")],
-                         cwd=_ROOT, env=env, capture_output=True, text=True, timeout=900)
+                          str(_ROOT / "tests" / test_file)],
+                         cwd=_ROOT, env=env, capture_output=True, text=True, timeout=timeout)
     tail = (run.stdout + run.stderr)[-3000:]
     assert run.returncode == 0, tail
     assert " passed" in run.stdout and "skipped" not in run.stdout.splitlines()[-1], tail
 
 
+_NEEDS_MS2_VENV = pytest.mark.skipif(not _MS2_PYTHON.is_file() and importlib.util.find_spec("mani_skill2") is None,
+                                     reason="no .venv-maniskill2: create it with bash scripts/maniskill2_venv.sh")
+
+
 @pytest.mark.maniskill2
-@pytest.mark.skipif(not _MS2_PYTHON.is_file() and importlib.util.find_spec("mani_skill2") is None,
-                    reason="no .venv-maniskill2: create it with bash scripts/maniskill2_venv.sh")
+@_NEEDS_MS2_VENV
+def test_real_stepping_in_the_maniskill2_venv():
+    _run_in_maniskill2_venv("test_maniskill2_real.py", timeout=900)
+
+
+@pytest.mark.maniskill2
+@_NEEDS_MS2_VENV
 def test_recipe_on_maniskill2_in_its_venv():
     # env.backend=maniskill2 end to end (tests/test_maniskill2_recipe.py), in the ManiSkill2 venv.
-    python = sys.executable if importlib.util.find_spec("mani_skill2") is not None else str(_MS2_PYTHON)
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTEST_", "VIRTUAL_ENV"))}
-    run = subprocess.run([python, "-W", "ignore", "-m", "pytest", "-q", "-m", "maniskill2", "-p", "no:cacheprovider",
-                          str(_ROOT / "tests" / "test_maniskill2_recipe.py")],
-                         cwd=_ROOT, env=env, capture_output=True, text=True, timeout=1200)
-    tail = (run.stdout + run.stderr)[-3000:]
-    assert run.returncode == 0, tail
-    assert " passed" in run.stdout and "skipped" not in run.stdout.splitlines()[-1], tail
+    _run_in_maniskill2_venv("test_maniskill2_recipe.py", timeout=1200)
 
 
 _OK_CUDA, _WHY_CUDA = ms2.maniskill2_available(check_device=bool(importlib.util.find_spec("sapien")), device="cuda")

@@ -503,7 +503,7 @@ def main(cfg: DictConfig) -> dict:
         checkpoint()
     env.close()
     info = {"frames": len(buffer), "budget": budget, "updates": trainer.updates, "env_steps": len(buffer)}
-    return evaluate_and_write(cfg, out, policy.eval(), "Dreamer-V2", logger, stages, info, fixed_goal=None)
+    return evaluate_and_write(cfg, out, policy.eval(), "Dreamer-V2", logger, stages, info)
 
 
 if __name__ == "__main__":

@@ -113,7 +113,8 @@ def main(cfg: DictConfig) -> dict:
     return evaluate_and_write(cfg, out, actor, "NeRF-RL", logger, stages,
                               {"frames": progress["frames"], "budget": budget, "updates": progress["updates"],
                                "random_frames": info["random_frames"], "nerf_updates": info["updates"],
-                               "env_steps": progress["frames"] + info["random_frames"]})
+                               "env_steps": progress["frames"] + info["random_frames"]},
+                              fixed_goal=cfg.ppo.fixed_goal)
 
 
 if __name__ == "__main__":

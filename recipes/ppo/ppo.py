@@ -212,16 +212,15 @@ def train_ppo(cfg: DictConfig, env, actor, critic, out: Path, logger, *, budget:
 
 
 def evaluate_and_write(cfg: DictConfig, out: Path, actor, label: str, logger, stages: dict, info: dict, *,
-                       fixed_goal: str | None = "ppo") -> dict:
+                       fixed_goal: str | None = None) -> dict:
     """Score the trained ``actor`` (its mean action) as ``label`` on the evaluation goals beside No-op and
     Random, and write ``metrics.json``/``metrics.md`` (``info`` goes into the stages record). ``fixed_goal``:
-    the one goal it trained on, if any (``"ppo"``: ``ppo.fixed_goal``), for the printed summary."""
+    the one goal it trained on, if any, for the printed summary."""
     t0 = time.perf_counter()
     test_env = make_env(cfg, goal_split=cfg.evaluation.goal_split, seed=cfg.seed + 1000)
     results, table = compare_policies(cfg, test_env, {label: actor.eval()}, strips_dir=out, logger=logger)
     stages["evaluate"] = time.perf_counter() - t0
     write_results(out, results, table, {"seconds": stages, label.lower().replace("-", "_"): info})
-    fixed_goal = cfg.ppo.fixed_goal if fixed_goal == "ppo" else fixed_goal
     goal = f"goal {fixed_goal!r} only" if fixed_goal else "the train goals"
     print(f"\n{cfg.task.name} ({cfg.preset.name} preset), {label} trained on {info['frames']} env steps on {goal}; "
           f"{cfg.evaluation.episodes} episodes on {cfg.evaluation.goal_split} goals:\n{table}\n")
@@ -253,7 +252,8 @@ def main(cfg: DictConfig) -> dict:
     progress, stages = train_ppo(cfg, env, actor, critic, out, logger, budget=budget)
     env.close()
     return evaluate_and_write(cfg, out, actor, "PPO", logger, stages,
-                              {"frames": progress["frames"], "budget": budget, "updates": progress["updates"]})
+                              {"frames": progress["frames"], "budget": budget, "updates": progress["updates"]},
+                              fixed_goal=cfg.ppo.fixed_goal)
 
 
 if __name__ == "__main__":
