@@ -84,6 +84,53 @@ def test_factorised_first_layers_equal_a_linear_layer_on_the_concatenated_inputs
     assert torch.allclose(rgb, torch.sigmoid(field.color_out(hc)), atol=1e-5)
 
 
+def _graph_node_names(*outputs):
+    seen, stack, names = set(), [o.grad_fn for o in outputs], []
+    while stack:
+        node = stack.pop()
+        if node is None or node in seen:
+            continue
+        seen.add(node)
+        names.append(type(node).__name__)
+        stack.extend(next_fn for next_fn, _ in node.next_functions)
+    return names
+
+
+@pytest.mark.parametrize("skip_layer", [None, 2])
+def test_field_backward_has_no_copy_slices_and_matches_the_out_of_place_reference(skip_layer):
+    # An in-place ReLU on a view (nn.Linear's output on a >2-D input is one) makes autograd rebuild the
+    # base in backward (CopySlices: a zero fill and a copy per layer); the field runs its MLP on 2-D
+    # matrices so that never happens. Its gradients equal an out-of-place evaluation of the same layers.
+    torch.manual_seed(0)
+    field = _field(num_density_layers=3, skip_layer=skip_layer)
+    x = (torch.rand(2, 5, 6, 3) * 0.2).requires_grad_()
+    d = nn.functional.normalize(torch.randn(2, 5, 3), dim=-1)
+    e_d, e_a = torch.randn(2, 1, 8, requires_grad=True), torch.randn(2, 1, 4, requires_grad=True)
+    sigma, rgb = field(x, d, e_d, e_a)
+    assert "CopySlices" not in _graph_node_names(sigma, rgb)
+    grads = torch.autograd.grad((sigma.square().sum() + rgb.sum()), (x, e_d, e_a, *field.parameters()))
+
+    def reference(x, e_d, e_a):
+        gx = field.position_encoding((x - field.scene_center) / field.config.scene_radius)
+        h = torch.relu(field.density_in_position(gx) + field.density_in_latent(e_d)[..., None, :])
+        for i, layer in enumerate(field.density_hidden, start=1):
+            pre = layer(h)
+            if i == skip_layer:
+                pre = pre + field.skip_position(gx) + field.skip_latent(e_d)[..., None, :]
+            h = torch.relu(pre)
+        s = nn.functional.softplus(field.density_out(h)[..., 0] - 1.0)
+        per_ray = field.color_in_latent(e_a) + field.color_in_direction(field.direction_encoding(d))
+        c = torch.sigmoid(field.color_out(torch.relu(field.color_in_feature(field.feature_out(h))
+                                                     + per_ray[..., None, :])))
+        return s, c
+
+    s_ref, c_ref = reference(x, e_d, e_a)
+    assert torch.allclose(sigma, s_ref, atol=1e-6) and torch.allclose(rgb, c_ref, atol=1e-6)
+    ref_grads = torch.autograd.grad((s_ref.square().sum() + c_ref.sum()), (x, e_d, e_a, *field.parameters()))
+    for g, r in zip(grads, ref_grads):
+        assert torch.allclose(g, r, atol=1e-5)
+
+
 def test_field_rejects_latents_of_the_wrong_size():
     field = _field()
     with pytest.raises(ValueError, match=r"deformation_latent: expected last dimension 8"):

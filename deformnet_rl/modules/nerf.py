@@ -197,27 +197,36 @@ class ConditionalNeRF(nn.Module):
 
     def density(self, positions: torch.Tensor, deformation_latent: torch.Tensor):
         """``f_den``: ``(density (..., S), feature F (..., S, feature_dim))``; depends on ``e_d`` only."""
+        lead, H = positions.shape[:-1], self.config.hidden_dim
         x = (positions - self.scene_center.to(positions.dtype)) / self.config.scene_radius
-        gx = self.position_encoding(x)  # (..., S, P)
+        gx = self.position_encoding(x.reshape(-1, 3))  # (N, P), N = all samples
         latent_term = self.density_in_latent(deformation_latent)[..., None, :]  # (..., 1, H)
-        # in-place ReLUs: the pre-activations are fresh temporaries no backward needs, so this saves one
-        # (samples x H) buffer per layer.
-        h = torch.relu_(self.density_in_position(gx) + latent_term)
+        # The samples run through the MLP as one (N, H) matrix. On a (..., S, H) input ``nn.Linear``
+        # returns a view of its 2-D result, and an in-place ReLU on a view makes autograd rebuild the whole
+        # base in backward (a zero fill and a copy of every hidden layer: 15 % of a step); on 2-D outputs
+        # the in-place ReLUs are free and save one (N, H) buffer per layer, since no backward needs the
+        # pre-activations.
+        h = torch.relu_(self.density_in_position(gx).view(*lead, H) + latent_term).view(-1, H)
         for i, layer in enumerate(self.density_hidden, start=1):
             pre = layer(h)
             if i == self.config.skip_layer:
-                pre = pre + self.skip_position(gx) + self.skip_latent(deformation_latent)[..., None, :]
-            h = torch.relu_(pre)
-        sigma = nn.functional.softplus(self.density_out(h)[..., 0] + self.config.density_bias)
-        return sigma, self.feature_out(h)
+                skip = self.skip_position(gx).view(*lead, H) + self.skip_latent(deformation_latent)[..., None, :]
+                h = torch.relu_(pre.view(*lead, H) + skip).view(-1, H)
+            else:
+                h = torch.relu_(pre)
+        sigma = nn.functional.softplus(self.density_out(h).view(lead) + self.config.density_bias)
+        return sigma, self.feature_out(h).view(*lead, self.config.feature_dim)
 
     def color(self, feature: torch.Tensor, directions: torch.Tensor, appearance_latent: torch.Tensor):
         """``f_rgb``: ``rgb (..., S, 3)`` in [0, 1] from ``F (..., S, F)``, ``d (..., 3)`` and ``e_a``."""
+        lead, C = feature.shape[:-1], self.config.color_hidden_dim
         per_ray = self.color_in_latent(appearance_latent)
         if self.color_in_direction is not None:
             per_ray = per_ray + self.color_in_direction(self.direction_encoding(directions))
-        h = torch.relu_(self.color_in_feature(feature) + per_ray[..., None, :])
-        return torch.sigmoid(self.color_out(h))
+        # 2-D matmuls and a fresh (not view) tensor under the in-place ReLU, as in density()
+        per_sample = self.color_in_feature(feature.reshape(-1, feature.shape[-1])).view(*lead, C)
+        h = torch.relu_(per_sample + per_ray[..., None, :]).view(-1, C)
+        return torch.sigmoid(self.color_out(h)).view(*lead, 3)
 
     def forward(self, positions, directions, deformation_latent, appearance_latent):
         positions = self._check(positions, directions, deformation_latent, appearance_latent)
