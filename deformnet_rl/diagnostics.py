@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 import torch
+from scipy import sparse
 from scipy.spatial import cKDTree
 from scipy.stats import spearmanr
 from tensordict import TensorDict
@@ -36,6 +37,7 @@ __all__ = [
     "dynamics_diagnostics",
     "reward_diagnostics",
     "pairwise_chamfer",
+    "pairwise_soft_iou",
 ]
 
 
@@ -235,3 +237,37 @@ def reward_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.Ten
     within = [_spearman(predicted[..., g].ravel(), -costs[..., g].ravel()) for g in range(G)]
     return {"reward_spearman": _spearman(predicted.ravel(), -costs.ravel()),
             "reward_spearman_within_goal": float(np.mean(within)), "pairs": int(costs.size)}
+
+def pairwise_soft_iou(particles_a, particles_b, bounds, resolution: int = 64) -> np.ndarray:
+    """``(A, B)`` soft IoUs (:func:`deformnet_rl.metrics.soft_iou`) between every pair of two stacks.
+
+    Each set's occupancy grid is built once, as a sparse row normalised by its maximum count; then
+    ``I = a_hat . b_hat`` for every pair is one sparse matrix product and ``U = sum a_hat + sum b_hat``,
+    so the ``A * B`` pairs cost ``A + B`` histograms instead of ``2 A B`` (the relabeling pool of an
+    SIoU task: hundreds of stored states against 64 goals).
+    """
+    from deformnet_rl.metrics import _as_bounds, _as_resolution, _cell_counts
+
+    box, res = _as_bounds(bounds), _as_resolution(resolution)
+
+    def grids(particles, name):
+        stack = np.asarray(torch.as_tensor(particles, dtype=torch.float64))
+        if stack.ndim != 3 or stack.shape[-1] != 3:
+            raise ValueError(f"pairwise_soft_iou: expected {name} as an (n, P, 3) stack, got {stack.shape}")
+        rows, cols, vals = [], [], []
+        for i, points in enumerate(stack):
+            cells, counts = _cell_counts(points, box, res)
+            if counts.size == 0:
+                raise ValueError(f"pairwise_soft_iou: no point of {name}[{i}] lies inside bounds "
+                                 f"lo={box[0].tolist()}, hi={box[1].tolist()}")
+            rows.append(np.full(cells.size, i))
+            cols.append(cells)
+            vals.append(counts / counts.max())
+        return sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                                 shape=(len(stack), res**3))
+
+    a, b = grids(particles_a, "particles_a"), grids(particles_b, "particles_b")
+    intersection = (a @ b.T).toarray()
+    union = np.asarray(a.sum(1)) + np.asarray(b.sum(1)).T
+    return intersection / (union - intersection)
+

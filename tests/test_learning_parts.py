@@ -13,9 +13,10 @@ from deformnet_rl.diagnostics import (
     encoder_diagnostics,
     nerf_diagnostics,
     pairwise_chamfer,
+    pairwise_soft_iou,
     reward_diagnostics,
 )
-from deformnet_rl.metrics import chamfer_distance
+from deformnet_rl.metrics import chamfer_distance, soft_iou
 from deformnet_rl.modules import ConditionalNeRF, NeRFRenderer, PointNetEncoder
 from deformnet_rl.modules.rendering import ray_box_intersection, sample_stratified
 from deformnet_rl.objectives.dynamics_loss import DeformNetDynamicsLoss
@@ -144,6 +145,41 @@ def test_goal_relabeler_future_goals_are_the_sequences_own_last_state():
         GoalRelabeler(future_fraction=0.5)
     with pytest.raises(ValueError, match="at most 1"):
         GoalRelabeler(fraction=0.7, future_fraction=0.5, cost_fn=chamfer_distance)
+
+
+def test_pairwise_soft_iou_equals_the_metric_for_every_pair_and_names_an_empty_grid():
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.rand(6, 300, 3, generator=g) * 0.1, torch.rand(4, 300, 3, generator=g) * 0.12
+    bounds = ([0.0, 0.0, 0.0], [0.1, 0.1, 0.1])
+    pairs = pairwise_soft_iou(a, b, bounds, resolution=8)
+    assert pairs.shape == (6, 4)
+    expected = np.array([[float(soft_iou(x, y, bounds, 8)) for y in b] for x in a])
+    np.testing.assert_allclose(pairs, expected, atol=1e-9)
+    np.testing.assert_allclose(pairwise_soft_iou(b, a, bounds, 8), pairs.T, atol=1e-12)  # symmetric
+    with pytest.raises(ValueError, match=r"particles_b\[1\] lies inside bounds"):
+        pairwise_soft_iou(a, torch.stack([b[0], b[1] + 1.0]), bounds, 8)
+    with pytest.raises(ValueError, match=r"\(n, P, 3\)"):
+        pairwise_soft_iou(a[0], b, bounds, 8)
+
+
+def test_relabeling_costs_follow_the_task_metric():
+    from types import SimpleNamespace
+
+    from omegaconf import OmegaConf
+
+    from deformnet_recipes.deformnet.deformnet import relabel_costs
+
+    bounds = np.array([[0.0, 0.0, 0.0], [0.1, 0.1, 0.1]])
+    env = SimpleNamespace(_env=SimpleNamespace(unwrapped=SimpleNamespace(soft_iou_grid=(bounds, 8))))
+    g = torch.Generator().manual_seed(1)
+    x, y = torch.rand(3, 200, 3, generator=g) * 0.1, torch.rand(3, 200, 3, generator=g) * 0.1
+    pairwise, batched = relabel_costs(OmegaConf.create({"task": {"metrics": ["soft_iou"]}}), env)
+    np.testing.assert_allclose(np.diag(pairwise(x, y)), 1.0 - soft_iou(x, y, bounds, 8).numpy(), atol=1e-6)
+    np.testing.assert_allclose(batched(x, y).numpy(), 1.0 - soft_iou(x, y, bounds, 8).numpy())
+    pairwise, batched = relabel_costs(OmegaConf.create({"task": {"metrics": ["chamfer_distance"]}}), env)
+    np.testing.assert_allclose(np.diag(pairwise(x, y)), chamfer_distance(x, y).numpy(), rtol=1e-5)
+    # a region goal (D2CD) is not a state: no relabeling
+    assert relabel_costs(OmegaConf.create({"task": {"metrics": ["d2cd"]}}), env) is None
 
 
 def _wm(**kwargs):

@@ -181,6 +181,11 @@ class DeformableEnv(gym.Env):
         return {"rgb": goal.rgb.copy(), "depth": goal.depth.copy(), "particles": goal.particles.copy(),
                 "intrinsics": np.asarray(self._intrinsics).copy(), "extrinsics": np.asarray(self._extrinsics).copy()}
 
+    @property
+    def soft_iou_grid(self) -> tuple[np.ndarray, int]:
+        """``(bounds (2, 3) metres, resolution)`` of the grid the ``soft_iou`` metric counts particles on."""
+        return np.asarray(self._siou_bounds).copy(), int(self._siou_resolution)
+
     def goal_cost(self, particles, name: str) -> float:
         """The task's cost (the negative reward) of ``particles (P, 3)`` against goal ``name``."""
         saved, self.goal = self.goal, self.get_goal(name)

@@ -101,9 +101,9 @@ dynamics:
   kl_alpha: 0.8
   free_nats: 1.0
   reward_scale: 100.0         # rewards (negative costs, metres) x this: unit-variance NLL then fits cm
-  relabel_fraction: 0.5      # share of sequences whose goal is a stored state (hindsight; CD tasks only)
+  relabel_fraction: 0.5      # share of sequences whose goal is a stored state (hindsight; CD and SIoU tasks, not D2CD regions)
   relabel_goals: 64          # size of the pool of stored states used as relabeled goals
-  future_relabel_fraction: 0.0  # share whose goal is the sequence's own last state (HER "future"; CD tasks)
+  future_relabel_fraction: 0.0  # share whose goal is the sequence's own last state (HER "future"; CD and SIoU tasks)
   action_frequencies: 0      # positional encoding of the action in the recurrent model (0: raw)
   reward_compare: true       # reward head also reads e^ - e_g (predicted embedding against the goal's)
   lambda_prior: 0.0          # weight of one-step prior predictions of embedding and reward (0: eq. 4 only)

@@ -39,6 +39,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_world_model,
     method_label,
     refresh_embeddings,
+    unwrapped_env,
     validate_config,
     with_embedding_slots,
     write_results,
@@ -62,9 +63,9 @@ from deformnet_rl.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from deformnet_rl.diagnostics import pairwise_chamfer
+from deformnet_rl.diagnostics import pairwise_chamfer, pairwise_soft_iou
 from deformnet_rl.distributed import DistributedContext
-from deformnet_rl.metrics import chamfer_distance
+from deformnet_rl.metrics import chamfer_distance, soft_iou
 from deformnet_rl.relabeling import GoalRelabeler
 from deformnet_rl.scoring import cost_of
 
@@ -83,12 +84,30 @@ def nerf_frames(sample: TensorDictBase, use_next: bool) -> TensorDictBase:
     return frames
 
 
+def relabel_costs(cfg: DictConfig, env):
+    """The task cost between stored states for goal relabeling, or None where a goal is not a state.
+
+    Returns ``(pairwise, batched)``: ``pairwise(a (A, P, 3), b (B, P, 3)) -> (A, B)`` numpy costs for the
+    goal pool and ``batched(x (n, P, 3), y (n, P, 3)) -> (n,)`` for HER's "future" goals, in the task's
+    unit: Chamfer distance in metres, or ``1 - SIoU`` on the env's SIoU grid. D2CD tasks (a goal region,
+    not a state) have none.
+    """
+    metric = cfg.task.metrics[0]
+    if metric == "chamfer_distance":
+        return pairwise_chamfer, chamfer_distance
+    if metric == "soft_iou":
+        bounds, resolution = unwrapped_env(env).soft_iou_grid
+        return (lambda a, b: 1.0 - pairwise_soft_iou(a, b, bounds, resolution),
+                lambda x, y: 1.0 - soft_iou(x, y, bounds, resolution))
+    return None
+
+
 def update_goal_pool(relabeler: GoalRelabeler, storage, pool: int, seed: int, costs_done: dict,
-                     ranks: DistributedContext | None = None) -> None:
-    """Pool of stored next states as relabeled goals: costs (Chamfer, metres) of every stored next state
-    against each, computed when the buffer grew (by rank 0 alone under ``torchrun``, then sent to the
-    others); embeddings read from the storage (call after ``refresh_embeddings``, which re-encodes them
-    with the current encoder)."""
+                     ranks: DistributedContext | None = None, pairwise_cost=pairwise_chamfer) -> None:
+    """Pool of stored next states as relabeled goals: the task costs (``pairwise_cost``, e.g. Chamfer in
+    metres) of every stored next state against each, computed when the buffer grew (by rank 0 alone under
+    ``torchrun``, then sent to the others); embeddings read from the storage (call after
+    ``refresh_embeddings``, which re-encodes them with the current encoder)."""
     n = len(storage)
     if costs_done.get("n") != n:
         g = torch.Generator().manual_seed(seed + n)
@@ -96,7 +115,7 @@ def update_goal_pool(relabeler: GoalRelabeler, storage, pool: int, seed: int, co
         costs = None
         if ranks is None or ranks.is_main:
             particles = storage[torch.arange(n)]["next", "particles"]
-            costs = pairwise_chamfer(particles, particles[costs_done["pool"]])
+            costs = np.asarray(pairwise_cost(particles, particles[costs_done["pool"]]), dtype=np.float64)
         costs_done["costs"] = torch.from_numpy(ranks.broadcast(costs) if ranks is not None else costs)
         costs_done["n"] = n
     relabeler.set_pool(storage[costs_done["pool"]]["next", "embedding"], costs_done["costs"])
@@ -242,14 +261,14 @@ def main(cfg: DictConfig) -> dict:
 
     buffer_dir = out / "buffer"
     wants_relabel = cfg.dynamics.relabel_fraction > 0 or cfg.dynamics.future_relabel_fraction > 0
-    relabel = wants_relabel and cfg.task.metrics[0] == "chamfer_distance"
+    relabel_cost = relabel_costs(cfg, env) if wants_relabel else None
+    relabel = relabel_cost is not None
     if wants_relabel and not relabel:
-        print(f"goal relabeling off: the cost of {cfg.task.name} is {cfg.task.metrics[0]}, not a Chamfer distance "
-              "between states")
+        print(f"goal relabeling off: the goals of {cfg.task.name} are regions ({cfg.task.metrics[0]}), not states")
     relabeler = GoalRelabeler(cfg.dynamics.relabel_fraction if relabel else 0.0,
                               reward_scale=cfg.dynamics.reward_scale, seed=cfg.seed + ranks.rank,
                               future_fraction=cfg.dynamics.future_relabel_fraction if relabel else 0.0,
-                              cost_fn=chamfer_distance)
+                              cost_fn=relabel_cost[1] if relabel else None)
     pool_cache: dict = {}
     rungs_history: list[dict] = []
 
@@ -427,7 +446,7 @@ def main(cfg: DictConfig) -> dict:
                 refresh_embeddings(sequences, encoder)
                 if relabeler.fraction > 0:
                     update_goal_pool(relabeler, sequences.storage, cfg.dynamics.relabel_goals, cfg.seed, pool_cache,
-                                     ranks)
+                                     ranks, pairwise_cost=relabel_cost[0])
                 refreshed_for = (progress["rep_updates"], len(sequences))
             for _ in range(n_dyn):
                 batch = sequences.sample().reshape(-1, cfg.dynamics.sequence_length)  # this rank's share

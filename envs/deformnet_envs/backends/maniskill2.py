@@ -641,6 +641,11 @@ class ManiSkill2Env(gym.Env):
         """Level (goal) names of split ``"train"``, ``"test"`` or ``"all"`` (:func:`split_levels`)."""
         return split_levels(self._levels, split)
 
+    @property
+    def soft_iou_grid(self) -> tuple[np.ndarray, int]:
+        """``(bounds (2, 3) metres, resolution)`` of the grid the ``soft_iou`` metric counts particles on."""
+        return np.asarray(self._siou_bounds, dtype=np.float64), _SIOU_RESOLUTION
+
     def goal_cost(self, particles, name: str) -> float:
         """The task's cost (the negative ``"cost"`` reward) of ``particles (P, 3)`` against level ``name``."""
         if name not in self._goal_x:
