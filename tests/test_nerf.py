@@ -127,7 +127,7 @@ def test_field_backward_has_no_copy_slices_and_matches_the_out_of_place_referenc
     s_ref, c_ref = reference(x, e_d, e_a)
     assert torch.allclose(sigma, s_ref, atol=1e-6) and torch.allclose(rgb, c_ref, atol=1e-6)
     ref_grads = torch.autograd.grad((s_ref.square().sum() + c_ref.sum()), (x, e_d, e_a, *field.parameters()))
-    for g, r in zip(grads, ref_grads):
+    for g, r in zip(grads, ref_grads, strict=True):
         assert torch.allclose(g, r, atol=1e-5)
 
 
