@@ -7,8 +7,8 @@ gamma(x) with 10 octaves, gamma(d) with 4), one observation with 8 views of 128 
 Printed per variant: ms per step (median over repeats), matmul FLOPs per step (counted by
 ``torch.utils.flop_counter.FlopCounterMode``, forward + backward; elementwise work is not counted),
 achieved GFLOP/s, the fraction of this machine's dense float32 matmul throughput (a 2048^3 sgemm timed in
-the same run), and the peak memory of a step (RSS high-water increase over one step, measured in a fresh
-subprocess so the variants do not share a high-water mark).
+the same run), and the peak memory of a step (RSS high-water mark over two steps above the RSS before them, measured in a
+fresh subprocess so the variants do not share a high-water mark).
 
 Variants:
 
@@ -20,9 +20,14 @@ Variants:
 * ``bf16``: ``factorised`` under CPU autocast to bfloat16, with ``--bf16``; its fraction is against a
   bfloat16 sgemm of the same size (reported separately, it is another peak).
 
+Each variant runs under two allocator settings, toggled before each of its timed steps (then one warm-up
+step): ``malloc`` = glibc's defaults, where every block above 32 MiB is a fresh mmap, page-faulted in on
+each step; ``heap`` = :func:`deformnet_rl.allocator.retain_freed_memory` (what ``deformnet-rl`` runs
+with), where the freed heap is reused. The minor page faults of one step are printed for each.
+
 Usage::
 
-    .venv/bin/python benchmarks/nerf.py            # concat vs factorised
+    .venv/bin/python benchmarks/nerf.py            # concat vs factorised, each under both allocators
     .venv/bin/python benchmarks/nerf.py --compile --bf16 --repeats 10
 
 The machine may be shared: medians over repeats damp the noise, and only ratios measured in the same run
@@ -50,6 +55,7 @@ from tensordict import TensorDict
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
+from deformnet_rl.allocator import retain_freed_memory
 from deformnet_rl.cameras import intrinsics_from_fov, look_at
 from deformnet_rl.modules import ConditionalNeRF, NeRFRenderer, PointNetEncoder
 from deformnet_rl.objectives import NeRFLoss
@@ -153,18 +159,28 @@ def _rss_bytes() -> int:
         return int(f.read().split()[1]) * resource.getpagesize()
 
 
-def memory_probe(variant: str) -> int:
-    """Peak RSS increase (bytes) over one step, after a warm-up step in the same fresh process."""
-    torch.set_num_threads(torch.get_num_threads())
+ALLOCATORS = ("malloc", "heap")
+
+
+def set_allocator(name: str) -> None:
+    if not retain_freed_memory(name == "heap"):
+        raise SystemExit("the allocator setting needs Linux with glibc (deformnet_rl.allocator)")
+
+
+def _minor_faults() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
+def memory_probe(variant: str, allocator: str) -> int:
+    """Peak RSS (bytes) over a warm-up and a timed step in a fresh process, above its RSS before the first
+    step (model and batch built): comparable across allocators, since a retained heap stays resident."""
+    set_allocator(allocator)
     loss, batch = make_loss(variant), make_batch()
+    base = _rss_bytes()
     step(loss, batch, variant)
     loss.zero_grad(set_to_none=True)
-    base = _rss_bytes()
-    peak_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     step(loss, batch, variant)
-    peak_after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    # the high-water mark of the warm-up and the timed step, above the RSS between them (grads freed)
-    return max(peak_after, peak_before) - base
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base
 
 
 def main() -> None:
@@ -172,11 +188,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed rounds (one step per variant each)")
     parser.add_argument("--compile", action="store_true", help="also time the torch.compile'd field")
     parser.add_argument("--bf16", action="store_true", help="also time bfloat16 autocast")
-    parser.add_argument("--memory-probe", help=argparse.SUPPRESS)
+    parser.add_argument("--memory-probe", nargs=2, help=argparse.SUPPRESS)
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args()
     if args.memory_probe:
-        print(memory_probe(args.memory_probe))
+        print(memory_probe(*args.memory_probe))
         return
 
     variants = ["concat", "factorised"] + (["compiled"] if args.compile else []) + (["bf16"] if args.bf16 else [])
@@ -192,46 +208,56 @@ def main() -> None:
 
     losses = {v: make_loss(v) for v in variants}
     first_step_s, flops = {}, {}
+    set_allocator("malloc")
     for v, loss in losses.items():
         first_step_s[v] = _timed(functools.partial(step, loss, batch, v))  # includes compilation if any
         step(loss, batch, v)
         with FlopCounterMode(display=False) as counter:
             step(loss, batch, v)
         flops[v] = counter.get_total_flops()
-    # Rounds interleave the variants and a fresh sgemm measurement, so that load from other processes on a
-    # shared machine hits every variant alike; each round's fraction uses that round's sgemm throughput.
-    times = {v: [] for v in variants}
-    fractions = {v: [] for v in variants}
+    # Rounds interleave the variants, the allocators and a fresh sgemm measurement, so that load from other
+    # processes on a shared machine hits every row alike; each round's fraction uses that round's sgemm.
+    rows_keys = [(v, a) for v in variants for a in ALLOCATORS]
+    times = {k: [] for k in rows_keys}
+    fractions = {k: [] for k in rows_keys}
+    faults = {k: [] for k in rows_keys}
     peaks32, peaks16 = [], []
     for _ in range(args.repeats):
         peaks32.append(matmul_gflops(torch.float32, repeats=2))
         if args.bf16:
             peaks16.append(matmul_gflops(torch.bfloat16, repeats=2))
-        for v, loss in losses.items():
-            dt = _timed(functools.partial(step, loss, batch, v))
-            times[v].append(dt)
+        for v, a in rows_keys:
+            set_allocator(a)
+            step(losses[v], batch, v)  # warm-up under this allocator (the heap fills once)
+            f0 = _minor_faults()
+            dt = _timed(functools.partial(step, losses[v], batch, v))
+            faults[(v, a)].append(_minor_faults() - f0)
+            times[(v, a)].append(dt)
             peak = peaks16[-1] if v == "bf16" else peaks32[-1]
-            fractions[v].append(flops[v] / dt / 1e9 / peak)
+            fractions[(v, a)].append(flops[v] / dt / 1e9 / peak)
+    set_allocator("malloc")
     peak32 = statistics.median(peaks32)
     peak16 = statistics.median(peaks16) if peaks16 else None
     print(f"dense matmul 2048^3 (median of rounds): float32 {peak32:.1f} GFLOP/s"
           + (f", bfloat16 {peak16:.1f} GFLOP/s" if peak16 else ""))
     rows = []
-    for v in variants:
-        ms = statistics.median(times[v]) * 1e3
+    for v, a in rows_keys:
+        ms = statistics.median(times[(v, a)]) * 1e3
         gflops = flops[v] / (ms / 1e3) / 1e9
-        probe = subprocess.run([sys.executable, __file__, "--memory-probe", v], capture_output=True, text=True)
+        probe = subprocess.run([sys.executable, __file__, "--memory-probe", v, a], capture_output=True, text=True)
         mem = int(probe.stdout.strip().splitlines()[-1]) / 2**20 if probe.returncode == 0 else float("nan")
-        frac = statistics.median(fractions[v])
-        rows.append(dict(variant=v, ms=ms, ms_min=min(times[v]) * 1e3, gflop=flops[v] / 1e9, gflops=gflops,
-                         fraction=frac, peak_mib=mem, first_step_s=first_step_s[v]))
-        print(f"{v:>10}: {ms:8.1f} ms/step (min {min(times[v]) * 1e3:.1f}), {flops[v] / 1e9:6.2f} GFLOP, "
+        frac = statistics.median(fractions[(v, a)])
+        rows.append(dict(variant=v, allocator=a, ms=ms, ms_min=min(times[(v, a)]) * 1e3, gflop=flops[v] / 1e9,
+                         gflops=gflops, fraction=frac, peak_mib=mem, first_step_s=first_step_s[v],
+                         minor_faults=int(statistics.median(faults[(v, a)]))))
+        print(f"{v:>10} {a:>6}: {ms:8.1f} ms/step (min {min(times[(v, a)]) * 1e3:.1f}), {flops[v] / 1e9:6.2f} GFLOP, "
               f"{gflops:6.1f} GFLOP/s, fraction of matmul peak {frac:.3f}, step peak memory {mem:7.1f} MiB, "
-              f"first step {first_step_s[v]:.1f} s", flush=True)
+              f"{rows[-1]['minor_faults']:7d} page faults/step", flush=True)
     base = rows[0]
     for r in rows[1:]:
-        print(f"{r['variant']} vs {base['variant']}: {base['ms'] / r['ms']:.2f}x faster, "
-              f"fraction {r['fraction'] / base['fraction']:.2f}x, memory {r['peak_mib'] / base['peak_mib']:.2f}x")
+        print(f"{r['variant']}/{r['allocator']} vs {base['variant']}/{base['allocator']}: "
+              f"{base['ms'] / r['ms']:.2f}x faster, fraction {r['fraction'] / base['fraction']:.2f}x, "
+              f"memory {r['peak_mib'] / base['peak_mib']:.2f}x")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(dict(matmul_gflops_fp32=peak32, matmul_gflops_bf16=peak16, rows=rows), f, indent=2)

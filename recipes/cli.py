@@ -62,6 +62,9 @@ def _override_problem(overrides: list[str]) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    from deformnet_rl.allocator import retain_freed_memory
+
+    retain_freed_memory()  # large temporaries reuse the heap instead of fresh page-faulted mmaps (1.3x a NeRF step)
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE)
         return 0
