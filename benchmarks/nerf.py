@@ -4,11 +4,11 @@ Setup: the default (paper-sized) PointNet encoder and ConditionalNeRF (4 x 256 d
 gamma(x) with 10 octaves, gamma(d) with 4), one observation with 8 views of 128 x 128 images and a cloud of
 2,048 points, 1,024 rays x 64 stratified samples, float32 on the CPU.
 
-Printed per variant: ms per step (median over repeats), matmul FLOPs per step (counted by
-``torch.utils.flop_counter.FlopCounterMode``, forward + backward; elementwise work is not counted),
-achieved GFLOP/s, the fraction of this machine's dense float32 matmul throughput (a 2048^3 sgemm timed in
-the same run), and the peak memory of a step (RSS high-water mark over two steps above the RSS before them, measured in a
-fresh subprocess so the variants do not share a high-water mark).
+Printed per variant and allocator: ms per step (median over every timed step), matmul FLOPs per step
+(counted by ``torch.utils.flop_counter.FlopCounterMode``, forward + backward; elementwise work is not
+counted), achieved GFLOP/s, the fraction of this machine's dense float32 matmul throughput (a 2048^3 sgemm
+timed just before each step, in the same process), the minor page faults of a step, and its peak memory
+(RSS high-water mark over the first two steps above the RSS before them).
 
 Variants:
 
@@ -20,15 +20,15 @@ Variants:
 * ``bf16``: ``factorised`` under CPU autocast to bfloat16, with ``--bf16``; its fraction is against a
   bfloat16 sgemm of the same size (reported separately, it is another peak).
 
-Each variant runs under two allocator settings, toggled before each of its timed steps (then one warm-up
-step): ``malloc`` = glibc's defaults, where every block above 32 MiB is a fresh mmap, page-faulted in on
-each step; ``heap`` = :func:`deformnet_rl.allocator.retain_freed_memory` (what ``deformnet-rl`` runs
-with), where the freed heap is reused. The minor page faults of one step are printed for each.
+Each variant runs under two allocator settings, each cell in its own fresh process (rounds alternate the
+order): ``malloc`` = glibc's defaults, where every block above its mmap threshold (at most 32 MiB) is a
+fresh mmap, page-faulted in on every step; ``heap`` = :func:`deformnet_rl.allocator.retain_freed_memory`
+(what ``deformnet-rl`` runs with), where freed blocks stay on the heap and are reused.
 
 Usage::
 
     .venv/bin/python benchmarks/nerf.py            # concat vs factorised, each under both allocators
-    .venv/bin/python benchmarks/nerf.py --compile --bf16 --repeats 10
+    .venv/bin/python benchmarks/nerf.py --compile --bf16 --repeats 5 --steps 3
 
 The machine may be shared: medians over repeats damp the noise, and only ratios measured in the same run
 mean anything.
@@ -163,42 +163,54 @@ ALLOCATORS = ("malloc", "heap")
 
 
 def set_allocator(name: str) -> None:
-    if not retain_freed_memory(name == "heap"):
-        raise SystemExit("the allocator setting needs Linux with glibc (deformnet_rl.allocator)")
+    """In a fresh process: ``malloc`` leaves glibc's defaults untouched, ``heap`` retains freed memory."""
+    if name == "heap" and not retain_freed_memory(True):
+        raise SystemExit("the heap setting needs Linux with glibc (deformnet_rl.allocator)")
 
 
 def _minor_faults() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
-def memory_probe(variant: str, allocator: str) -> int:
-    """Peak RSS (bytes) over a warm-up and a timed step in a fresh process, above its RSS before the first
-    step (model and batch built): comparable across allocators, since a retained heap stays resident."""
+def worker(allocator: str, variant: str, steps: int) -> dict:
+    """One fresh process, one allocator, one variant: a warm-up step, then ``steps`` timed steps, each
+    beside an sgemm of the same moment; the peak memory of the first two steps (RSS high-water mark above
+    the RSS before them)."""
     set_allocator(allocator)
-    loss, batch = make_loss(variant), make_batch()
+    batch, loss = make_batch(), make_loss(variant)
     base = _rss_bytes()
+    first = _timed(functools.partial(step, loss, batch, variant))  # includes compilation if any
     step(loss, batch, variant)
-    loss.zero_grad(set_to_none=True)
-    step(loss, batch, variant)
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base
+    with FlopCounterMode(display=False) as counter:
+        step(loss, batch, variant)
+    rows = []
+    for _ in range(steps):
+        sgemm = matmul_gflops(torch.bfloat16 if variant == "bf16" else torch.float32, repeats=2)
+        f0 = _minor_faults()
+        dt = _timed(functools.partial(step, loss, batch, variant))
+        rows.append(dict(s=dt, faults=_minor_faults() - f0, sgemm_gflops=sgemm))
+    return dict(flops=counter.get_total_flops(), first_step_s=first, peak_bytes=peak, steps=rows)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=5, help="timed rounds (one step per variant each)")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="rounds; each runs one fresh process per variant and allocator (order alternating)")
+    parser.add_argument("--steps", type=int, default=2, help="timed steps per variant in each process")
     parser.add_argument("--compile", action="store_true", help="also time the torch.compile'd field")
     parser.add_argument("--bf16", action="store_true", help="also time bfloat16 autocast")
-    parser.add_argument("--memory-probe", nargs=2, help=argparse.SUPPRESS)
+    parser.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args()
-    if args.memory_probe:
-        print(memory_probe(*args.memory_probe))
+    if args.worker:
+        allocator, variant, steps = args.worker
+        print(json.dumps(worker(allocator, variant, int(steps))))
         return
 
     variants = ["concat", "factorised"] + (["compiled"] if args.compile else []) + (["bf16"] if args.bf16 else [])
-    batch = make_batch()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {NUM_RAYS} rays x {NUM_SAMPLES} samples, "
-          f"{VIEWS} views of {IMAGE}^2, {POINTS} points")
+          f"{VIEWS} views of {IMAGE}^2, {POINTS} points; {args.repeats} rounds x {args.steps} steps")
     # the two formulations compute the same function
     ref, fac = make_loss("concat"), make_loss("factorised")
     o, d = torch.zeros(4, 3), nn.functional.normalize(torch.randn(4, 3), dim=-1)
@@ -206,61 +218,42 @@ def main() -> None:
     e_d, e_a = torch.randn(4, 64), torch.randn(4, 16)
     assert torch.allclose(ref.renderer.field(x, d, e_d, e_a)[1], fac.renderer.field(x, d, e_d, e_a)[1], atol=1e-5)
 
-    losses = {v: make_loss(v) for v in variants}
-    first_step_s, flops = {}, {}
-    set_allocator("malloc")
-    for v, loss in losses.items():
-        first_step_s[v] = _timed(functools.partial(step, loss, batch, v))  # includes compilation if any
-        step(loss, batch, v)
-        with FlopCounterMode(display=False) as counter:
-            step(loss, batch, v)
-        flops[v] = counter.get_total_flops()
-    # Rounds interleave the variants, the allocators and a fresh sgemm measurement, so that load from other
-    # processes on a shared machine hits every row alike; each round's fraction uses that round's sgemm.
-    rows_keys = [(v, a) for v in variants for a in ALLOCATORS]
-    times = {k: [] for k in rows_keys}
-    fractions = {k: [] for k in rows_keys}
-    faults = {k: [] for k in rows_keys}
-    peaks32, peaks16 = [], []
-    for _ in range(args.repeats):
-        peaks32.append(matmul_gflops(torch.float32, repeats=2))
-        if args.bf16:
-            peaks16.append(matmul_gflops(torch.bfloat16, repeats=2))
-        for v, a in rows_keys:
-            set_allocator(a)
-            step(losses[v], batch, v)  # warm-up under this allocator (the heap fills once)
-            f0 = _minor_faults()
-            dt = _timed(functools.partial(step, losses[v], batch, v))
-            faults[(v, a)].append(_minor_faults() - f0)
-            times[(v, a)].append(dt)
-            peak = peaks16[-1] if v == "bf16" else peaks32[-1]
-            fractions[(v, a)].append(flops[v] / dt / 1e9 / peak)
-    set_allocator("malloc")
-    peak32 = statistics.median(peaks32)
-    peak16 = statistics.median(peaks16) if peaks16 else None
-    print(f"dense matmul 2048^3 (median of rounds): float32 {peak32:.1f} GFLOP/s"
-          + (f", bfloat16 {peak16:.1f} GFLOP/s" if peak16 else ""))
+    # Rounds alternate the allocators' order so that load from other processes on a shared machine hits
+    # both alike; every step's fraction uses the sgemm measured just before it in the same process.
+    cells = [(v, a) for v in variants for a in ALLOCATORS]
+    runs = {c: [] for c in cells}
+    for r in range(args.repeats):
+        for v, a in (cells if r % 2 == 0 else cells[::-1]):
+            proc = subprocess.run([sys.executable, __file__, "--worker", a, v, str(args.steps)],
+                                  capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise SystemExit(f"worker {v}/{a} failed:\n{proc.stderr[-2000:]}")
+            runs[(v, a)].append(json.loads(proc.stdout.strip().splitlines()[-1]))
     rows = []
-    for v, a in rows_keys:
-        ms = statistics.median(times[(v, a)]) * 1e3
-        gflops = flops[v] / (ms / 1e3) / 1e9
-        probe = subprocess.run([sys.executable, __file__, "--memory-probe", v, a], capture_output=True, text=True)
-        mem = int(probe.stdout.strip().splitlines()[-1]) / 2**20 if probe.returncode == 0 else float("nan")
-        frac = statistics.median(fractions[(v, a)])
-        rows.append(dict(variant=v, allocator=a, ms=ms, ms_min=min(times[(v, a)]) * 1e3, gflop=flops[v] / 1e9,
-                         gflops=gflops, fraction=frac, peak_mib=mem, first_step_s=first_step_s[v],
-                         minor_faults=int(statistics.median(faults[(v, a)]))))
-        print(f"{v:>10} {a:>6}: {ms:8.1f} ms/step (min {min(times[(v, a)]) * 1e3:.1f}), {flops[v] / 1e9:6.2f} GFLOP, "
-              f"{gflops:6.1f} GFLOP/s, fraction of matmul peak {frac:.3f}, step peak memory {mem:7.1f} MiB, "
-              f"{rows[-1]['minor_faults']:7d} page faults/step", flush=True)
+    for v in variants:
+        for a in ALLOCATORS:
+            done = runs[(v, a)]
+            flops = done[0]["flops"]
+            steps = [st for run in done for st in run["steps"]]
+            ms = statistics.median(st["s"] for st in steps) * 1e3
+            frac = statistics.median(flops / st["s"] / 1e9 / st["sgemm_gflops"] for st in steps)
+            mem = statistics.median(run["peak_bytes"] for run in done) / 2**20
+            rows.append(dict(variant=v, allocator=a, ms=ms, ms_min=min(st["s"] for st in steps) * 1e3,
+                             gflop=flops / 1e9, gflops=flops / (ms / 1e3) / 1e9, fraction=frac, peak_mib=mem,
+                             sgemm_gflops=statistics.median(st["sgemm_gflops"] for st in steps),
+                             minor_faults=int(statistics.median(st["faults"] for st in steps)),
+                             first_step_s=statistics.median(run["first_step_s"] for run in done)))
+            r = rows[-1]
+            print(f"{v:>10} {a:>6}: {ms:8.1f} ms/step (min {r['ms_min']:.1f}), {r['gflop']:6.2f} GFLOP, "
+                  f"{r['gflops']:6.1f} GFLOP/s, sgemm {r['sgemm_gflops']:6.1f} GFLOP/s, fraction of the sgemm "
+                  f"{frac:.3f}, {r['minor_faults']:7d} page faults/step, peak memory {mem:7.1f} MiB", flush=True)
     base = rows[0]
     for r in rows[1:]:
         print(f"{r['variant']}/{r['allocator']} vs {base['variant']}/{base['allocator']}: "
-              f"{base['ms'] / r['ms']:.2f}x faster, fraction {r['fraction'] / base['fraction']:.2f}x, "
-              f"memory {r['peak_mib'] / base['peak_mib']:.2f}x")
+              f"{base['ms'] / r['ms']:.2f}x faster, fraction {r['fraction'] / base['fraction']:.2f}x")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(dict(matmul_gflops_fp32=peak32, matmul_gflops_bf16=peak16, rows=rows), f, indent=2)
+            json.dump(dict(rows=rows), f, indent=2)
 
 
 if __name__ == "__main__":
