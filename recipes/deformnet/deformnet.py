@@ -57,6 +57,7 @@ from deformnet_recipes.deformnet.rungs import (
     save_rungs_figure,
     true_costs,
 )
+from deformnet_rl.allocator import retain_freed_memory
 from deformnet_rl.checkpoint import (
     remove_stale_temporaries,
     rng_state,
@@ -214,6 +215,7 @@ def _store_batches(collector, episodes, done_before, desc, buffer, embedding_dim
 
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
+    retain_freed_memory()  # large temporaries reuse the heap (deformnet_rl.allocator)
     try:
         validate_config(cfg)
         check_ray_backend(cfg)

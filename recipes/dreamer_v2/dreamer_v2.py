@@ -69,6 +69,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     validate_config,
 )
 from deformnet_recipes.ppo.ppo import evaluate_and_write, ppo_budget
+from deformnet_rl.allocator import retain_freed_memory
 from deformnet_rl.checkpoint import rng_state, save_checkpoint, set_rng_state
 from deformnet_rl.modules import MultiViewCNNEncoder
 from deformnet_rl.modules.rssm import CategoricalRSSMPrior, RSSMPosteriorV3
@@ -428,6 +429,7 @@ _KEYS = ("rgb", "goal_rgb", "action", ("next", "rgb"), ("next", "reward"), ("nex
 
 @hydra.main(config_path=".", config_name="dreamer_v2", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
+    retain_freed_memory()  # large temporaries reuse the heap (deformnet_rl.allocator)
     budget = ppo_budget(cfg)
     try:
         validate_config(cfg)

@@ -44,6 +44,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     write_results,
 )
 from deformnet_recipes.deformnet.evaluation import compare_policies
+from deformnet_rl.allocator import retain_freed_memory
 from deformnet_rl.checkpoint import (
     rng_state,
     save_checkpoint,
@@ -232,6 +233,7 @@ def evaluate_and_write(cfg: DictConfig, out: Path, actor, label: str, logger, st
 def start_ppo_run(cfg: DictConfig) -> tuple[int, object, Path, object]:
     """What the PPO-trained recipes (PPO, NeRF-RL) start with: the budget, the checked config, the train
     env (the train goals or ``ppo.fixed_goal``), the run folder and the logger; bad values stop here."""
+    retain_freed_memory()  # large temporaries reuse the heap (deformnet_rl.allocator)
     budget = ppo_budget(cfg)
     try:
         validate_config(cfg)
