@@ -33,11 +33,13 @@ Usage::
 The machine may be shared: medians over repeats damp the noise, and only ratios measured in the same run
 mean anything.
 
-Measured here (2 cores, AMX-capable Xeon, torch 2.13 CPU; shared machine): about 4 s per step and 0.25 to
-0.32 of the fp32 sgemm throughput for both fp32 formulations; the factorisation removes 8 % of the FLOPs
-(134.6 -> 123.9 GFLOP) but not time (0.93x to 1.0x); ``torch.compile`` of the field compiled in 45 s and
-gave 0.97x; bfloat16 autocast ran 1.42x faster than fp32. A bare fp32 MLP of the density net's shape
-reaches 0.48 of sgemm here, so about half of the step is spent outside the field's matmuls.
+Measured here (2 cores, torch 2.13 CPU, 2026-12-17, the machine's other jobs paused; sgemm 282-312
+GFLOP/s): ``factorised`` with the retained heap 0.70 s per step, **0.577** of the sgemm (870 page faults a
+step); under glibc's defaults 1.00 s, 0.464 (287k page faults); the textbook ``concat`` 0.403 -> 0.546 with
+the heap. Before the field ran its MLP on 2-D matrices (an in-place ReLU on the view ``nn.Linear`` returns
+for a >2-D input made autograd rebuild each hidden layer in backward) the same step ran at 0.31-0.37
+(443k-459k page faults). Earlier, on a loaded machine: ``torch.compile`` of the field compiled in 45 s and
+gave 0.97x (0.90x this session); bfloat16 autocast ran 1.42x faster than fp32.
 """
 from __future__ import annotations
 
