@@ -5,9 +5,12 @@ most 32 MiB) with a fresh ``mmap`` and unmaps it on ``free``, so each large temp
 faulted in page by page and zeroed by the kernel every time: a paper-sized NeRF step (65,536 samples x 256
 channels = 64 MiB per activation) took 313,000 minor page faults, and a quarter of its time. With
 ``mallopt(M_MMAP_MAX, 0)`` the blocks come from the heap, and ``M_TRIM_THRESHOLD`` keeps the freed heap
-mapped, so the next step reuses the same pages (25,000 faults; the step 1.32x faster, measured side by side
-in one process by ``benchmarks/nerf.py``). The price: the process keeps its peak heap instead of returning
-it to the system.
+mapped, so the next step reuses the same pages (25,000 faults; the step 1.4x faster, measured side by side
+in fresh processes by ``benchmarks/nerf.py``). The price: the process keeps its peak heap instead of
+returning it to the system, and the heap can fragment (PyTorch's 64-byte-aligned blocks do not always fit
+a freed hole of their own size), so the peak is higher: 790 against 526 MiB for that step. The gain holds
+for a loop's steady state, where many blocks of a few sizes are freed and coalesce, not for one block
+allocated and freed alone.
 
 Written by hand because it is one ``mallopt`` call: jemalloc or tcmalloc (``LD_PRELOAD``, or
 ``python -m torch.backends.xeon.run_cpu --enable-jemalloc``) do the same, but must be installed and set

@@ -1,31 +1,39 @@
 import platform
-import resource
+import subprocess
+import sys
 
 import pytest
-import torch
-
-from deformnet_rl.allocator import retain_freed_memory
 
 pytestmark = pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="the setting is glibc's mallopt")
 
-_MIB = 64  # above glibc's largest mmap threshold (32 MiB): always a fresh mmap under its defaults
-
-
-def _faults_of_a_fresh_block() -> int:
-    """Minor page faults of allocating, touching and freeing a 64 MiB tensor, after such blocks were freed."""
-    for _ in range(2):  # allocated, touched, freed (the heap grows to fit on the first rounds)
-        torch.ones(_MIB * 2**20 // 4)
+# A training loop in small: an MLP's forward and backward on 65,536 x 256 activations (64 MiB each, above
+# glibc's largest mmap threshold); prints the minor page faults of each of 6 steps. Run in a fresh process
+# so that no earlier test's allocator state counts.
+_PROBE = """
+import resource, sys, torch
+from deformnet_rl.allocator import retain_freed_memory
+if sys.argv[1] == "heap":
+    assert retain_freed_memory(True)
+torch.manual_seed(0)
+mlp = torch.nn.Sequential(*[m for _ in range(3) for m in (torch.nn.Linear(256, 256), torch.nn.ReLU())])
+x = torch.randn(65536, 256)
+for _ in range(6):
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    torch.ones(_MIB * 2**20 // 4)
-    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+    mlp.zero_grad(set_to_none=True)
+    mlp(x).square().mean().backward()
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
 
 
-def test_retained_heap_serves_a_freed_large_block_again_without_page_faults():
-    pages = _MIB * 2**20 // resource.getpagesize()
-    try:
-        assert retain_freed_memory(False)
-        assert _faults_of_a_fresh_block() > 0.8 * pages  # glibc's default: a new mmap, every page faulted in
-        assert retain_freed_memory(True)
-        assert _faults_of_a_fresh_block() < 0.1 * pages  # the freed heap block is reused
-    finally:
-        retain_freed_memory(True)  # what deformnet-rl runs with
+def _faults_per_step(allocator: str) -> list[int]:
+    out = subprocess.run([sys.executable, "-c", _PROBE, allocator], capture_output=True, text=True, check=True)
+    return [int(line) for line in out.stdout.split()]
+
+
+def test_retained_heap_serves_a_training_steps_temporaries_without_page_faults():
+    pages_per_activation = 65536 * 256 * 4 // 4096
+    default, heap = _faults_per_step("malloc"), _faults_per_step("heap")
+    # glibc's defaults: every 64 MiB temporary is a fresh mmap, faulted in anew on every step
+    assert min(default[2:]) > 4 * pages_per_activation
+    # retained heap: once the heap has grown to the step's working set, the steps reuse it
+    assert max(heap[3:]) < 0.05 * pages_per_activation
