@@ -3,9 +3,9 @@
 PyTorch's CPU tensors come straight from ``malloc``. glibc serves every block above its mmap threshold (at
 most 32 MiB) with a fresh ``mmap`` and unmaps it on ``free``, so each large temporary of a training step is
 faulted in page by page and zeroed by the kernel every time: a paper-sized NeRF step (65,536 samples x 256
-channels = 64 MiB per activation) took 313,000 minor page faults, and a quarter of its time. With
+channels = 64 MiB per activation) took 287,000 minor page faults, and 30 % of its time. With
 ``mallopt(M_MMAP_MAX, 0)`` the blocks come from the heap, and ``M_TRIM_THRESHOLD`` keeps the freed heap
-mapped, so the next step reuses the same pages (25,000 faults; the step 1.4x faster, measured side by side
+mapped, so the next step reuses the same pages (870 faults; the step 1.43x faster, measured side by side
 in fresh processes by ``benchmarks/nerf.py``). The price: the process keeps its peak heap instead of
 returning it to the system, and the heap can fragment (PyTorch's 64-byte-aligned blocks do not always fit
 a freed hole of their own size), so the peak is higher: 790 against 526 MiB for that step. The gain holds
