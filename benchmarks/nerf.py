@@ -39,7 +39,7 @@ step); under glibc's defaults 1.00 s, 0.464 (287k page faults); the textbook ``c
 the heap. Before the field ran its MLP on 2-D matrices (an in-place ReLU on the view ``nn.Linear`` returns
 for a >2-D input made autograd rebuild each hidden layer in backward) the same step ran at 0.31-0.37
 (443k-459k page faults). Earlier, on a loaded machine: ``torch.compile`` of the field compiled in 45 s and
-gave 0.97x (0.90x this session); bfloat16 autocast ran 1.42x faster than fp32.
+gave 0.97x (0.90x on 2026-12-17); bfloat16 autocast ran 1.42x faster than fp32.
 """
 from __future__ import annotations
 
