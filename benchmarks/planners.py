@@ -441,27 +441,35 @@ def make_peer(name, env, population, seed):
 
 
 def run_peers(problems, planners, budgets, seeds, first_seed=0):
+    """Every (problem, budget) cell runs all planners seed by seed, interleaved (seed 0 of every planner, then
+    seed 1, ...), so a change of machine load during the run falls on all of them alike and the time ratios
+    compare calls made at the same moment; the planner order rotates with the seed."""
     results = {}
     for prob in problems:
         factory = PEER_PROBLEMS[prob][0]
-        for name in planners:
-            for budget in budgets:
-                pop = _population_for(name, budget)
-                rets, calls, evals = [], [], []
-                for seed in range(first_seed, first_seed + seeds):
+        for budget in budgets:
+            pops = {name: _population_for(name, budget) for name in planners}
+            rets = {name: [] for name in planners}
+            calls = {name: [] for name in planners}
+            evals = {name: [] for name in planners}
+            for j, seed in enumerate(range(first_seed, first_seed + seeds)):
+                for name in planners[j % len(planners):] + planners[: j % len(planners)]:
                     env = factory()
                     meter = Meter(PEER_HORIZON).attach(env)
                     torch.manual_seed(seed)
-                    policy = make_peer(name, env, pop, seed)
+                    policy = make_peer(name, env, pops[name], seed)
                     cost, call_s = closed_loop(env, policy, meter, PEER_STEPS)
-                    rets.append(-cost)
-                    calls.append(call_s)
-                    evals.append(meter.rows / PEER_HORIZON / PEER_STEPS)
+                    rets[name].append(-cost)
+                    calls[name].append(call_s)
+                    evals[name].append(meter.rows / PEER_HORIZON / PEER_STEPS)
+            for name in planners:
                 results[(prob, name, budget)] = {
-                    "return": statistics.mean(rets), "std": statistics.stdev(rets) if seeds > 1 else 0.0,
-                    "evals": statistics.mean(evals), "call_ms": 1e3 * statistics.mean(calls), "population": pop}
+                    "return": statistics.mean(rets[name]),
+                    "std": statistics.stdev(rets[name]) if seeds > 1 else 0.0,
+                    "evals": statistics.mean(evals[name]), "call_ms": 1e3 * statistics.mean(calls[name]),
+                    "population": pops[name]}
                 r = results[(prob, name, budget)]
-                print(f"{prob:18s} {name:13s} budget {budget:5d} (N={pop:4d}) evals/call {r['evals']:7.1f} "
+                print(f"{prob:18s} {name:13s} budget {budget:5d} (N={pops[name]:4d}) evals/call {r['evals']:7.1f} "
                       f"return {r['return']:10.4f} ± {r['std']:.4f}  {r['call_ms']:.1f} ms/call", flush=True)
         # the best known return: the best cell, or a long reference run of ICEMPlanner (10 iterations of 1,024
         # candidates with the gradient step, about 8,000 evaluations per call), whichever is higher
