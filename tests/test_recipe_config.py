@@ -136,3 +136,12 @@ def test_make_env_stops_on_an_unknown_backend_before_building_anything():
     cfg = _compose(["env.backend=mujoco"])
     with pytest.raises(ValueError, match=r"env.backend: expected one of \['genesis', 'maniskill2'\]"):
         make_env(cfg)
+
+
+def test_planning_seed_defaults_to_the_runs_seed_and_seeds_the_planner_alone():
+    from deformnet_recipes.deformnet.deformnet_utils import planner_seed
+
+    assert planner_seed(_compose(["seed=3"])) == 3
+    assert planner_seed(_compose(["seed=3", "planning.seed=7"])) == 7
+    with pytest.raises(ValueError, match="planning.seed: expected an integer or null"):
+        planner_seed(_compose(["planning.seed=abc"]))

@@ -384,7 +384,7 @@ def make_planner(cfg: DictConfig, world_model: DeformNetWorldModel | LatentDynam
     if cfg.planner == "icem":
         return ICEMPlanner(latent_env, p.horizon, p.optim_steps, p.num_candidates, p.top_k,
                            grad_steps=p.gradient_steps, return_threshold=p.return_threshold,
-                           init_std=p.init_std, bound_handling=p.bound_handling, seed=cfg.seed)
+                           init_std=p.init_std, bound_handling=p.bound_handling, seed=planner_seed(cfg))
     if cfg.planner == "cem":
         return CEMPlanner(latent_env, p.horizon, p.optim_steps, p.num_candidates, p.top_k)
     if cfg.planner == "mppi":
@@ -436,7 +436,17 @@ def make_oracle_policy(cfg: DictConfig, env, *, required: bool = True):
     return SimOraclePolicy(raw.oracle_dynamics(), env.action_spec, planning_horizon=p.horizon,
                            optim_steps=p.optim_steps, num_candidates=p.num_candidates, top_k=p.top_k,
                            grad_steps=p.gradient_steps, init_std=p.init_std, bound_handling=p.bound_handling,
-                           seed=cfg.seed)
+                           seed=planner_seed(cfg))
+
+
+def planner_seed(cfg: DictConfig) -> int:
+    """The seed of the planner's generator: ``planning.seed``, or the run's ``seed`` when it is null."""
+    seed = OmegaConf.select(cfg, "planning.seed")
+    if seed is None:
+        return cfg.seed
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ValueError(f"planning.seed: expected an integer or null, got {seed!r}")
+    return seed
 
 
 def make_policy(cfg: DictConfig, encoder, world_model, env):
