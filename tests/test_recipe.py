@@ -165,6 +165,12 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     again = evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episodes=1"])
     assert again["DeformNet"]["summary"]["chamfer_distance"]["n"] == 1
     assert (tmp_path / "evaluate" / "metrics.md").exists()
+    # a second evaluation goes to its own folder: nothing already written is lost
+    first = (tmp_path / "evaluate" / "metrics.json").read_text()
+    evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episodes=1", "planning.seed=5"])
+    assert (tmp_path / "evaluate" / "metrics.json").read_text() == first
+    assert "planning.seed=5" in (tmp_path / "evaluate_2" / "overrides.yaml").read_text()
+    assert (tmp_path / "evaluate_2" / "metrics.md").exists()
     with pytest.raises(ValueError, match="unknown config key 'evaluation.episods'"):
         evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episods=1"])
     with pytest.raises(ValueError, match=r"evaluation.goal_split: expected one of .*got 'tset'"):

@@ -184,7 +184,9 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
 
     ``overrides`` are ``key=value`` strings applied to the checkpoint's config; unknown keys are errors.
     ``task=<name>`` only checks that the checkpoint was trained on that task (its models fit no other).
-    Results go to ``<checkpoint folder>/evaluate/``.
+    Results go to ``<checkpoint folder>/evaluate/`` (``evaluate_2/``, ``evaluate_3/``, ... when taken, so one
+    evaluation never overwrites another), with ``overrides.yaml`` naming the checkpoint and the overrides,
+    and the first episode of each method as PNG + GIF when ``evaluation.video``.
 
     Raises:
         ValueError: a malformed or unknown override, ``task=`` naming another task than the checkpoint's,
@@ -226,11 +228,23 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
     encoder.load_state_dict(state["encoder"])
     world_model.load_state_dict(state["world_model"])
     encoder.eval(), world_model.eval()
-    results, table = compare_methods(cfg, env, encoder, world_model, method_label(cfg))
-    out = Path(checkpoint).parent / "evaluate"
+    out = _free_evaluation_dir(Path(checkpoint).parent)
+    out.mkdir(parents=True)
+    (out / "overrides.yaml").write_text(yaml.safe_dump({"checkpoint": str(checkpoint), "overrides": list(overrides)}))
+    results, table = compare_methods(cfg, env, encoder, world_model, method_label(cfg), strips_dir=out)
     write_results(out, results, table, {})
     print(table)
+    print(f"results: {out}")
     return results
+
+
+def _free_evaluation_dir(run_dir: Path) -> Path:
+    """``evaluate/``, or ``evaluate_2/``, ``evaluate_3/``, ... if taken: an evaluation never overwrites another."""
+    out, n = run_dir / "evaluate", 1
+    while out.exists():
+        n += 1
+        out = run_dir / f"evaluate_{n}"
+    return out
 
 
 @torch.no_grad()
