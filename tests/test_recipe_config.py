@@ -145,3 +145,5 @@ def test_planning_seed_defaults_to_the_runs_seed_and_seeds_the_planner_alone():
     assert planner_seed(_compose(["seed=3", "planning.seed=7"])) == 7
     with pytest.raises(ValueError, match="planning.seed: expected an integer or null"):
         planner_seed(_compose(["planning.seed=abc"]))
+    with pytest.raises(ValueError, match="planning.seed: expected an integer or null"):
+        validate_config(_compose(["planning.seed=abc"]))

@@ -168,6 +168,7 @@ def validate_config(cfg: DictConfig) -> None:
     timeout = cfg.distributed.timeout_s
     if not isinstance(timeout, (int, float)) or isinstance(timeout, bool) or not timeout > 0:
         raise ValueError(f"distributed.timeout_s: expected a positive number of seconds, got {timeout!r}")
+    planner_seed(cfg)  # a bad planning.seed stops here, before any collection
     init_std = cfg.planning.init_std
     if not isinstance(init_std, (int, float)) or isinstance(init_std, bool) or not init_std > 0:
         raise ValueError(f"planning.init_std: expected a positive fraction of the action half-range, got {init_std!r}")
