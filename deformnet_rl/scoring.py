@@ -23,8 +23,10 @@ __all__ = [
     "bootstrap_interval",
     "cost_metric_name",
     "cost_of",
+    "cost_by_step",
     "cost_reduction",
     "results_table",
+    "step_table",
     "short_name",
     "summarise",
 ]
@@ -347,3 +349,81 @@ def results_table(results: Mapping[str, Mapping], metrics: Sequence[str], cost_m
                       f"{level}paired bootstrap interval"]
     return "\n".join(lines)
 
+
+
+# ------------------------------------------------------------------------------------- cost by step
+def cost_by_step(episodes: Sequence[Mapping], metrics: Sequence[str], steps: int) -> np.ndarray:
+    """Mean cost over episodes at the start (index 0) and after each of ``steps`` steps.
+
+    Each episode row carries ``"per_step"``: ``{metric: [value at the start, after step 1, ...]}`` (what
+    the recipe's evaluation records). An episode that ended before ``steps`` (its goal reached) keeps its
+    last value: nothing acts on it after the end. The cost is :func:`cost_of`'s. It answers "which step
+    helps and which undoes?", e.g. a first step that halves the cost and later ones that add it back.
+
+    Args:
+        episodes (sequence of mapping): episode rows with a ``"per_step"`` entry.
+        metrics (sequence of str): the task's metrics (the cost is chosen from them).
+        steps (int): the episode length (``env.max_steps``); the result has ``steps + 1`` entries.
+
+    Returns:
+        ``(steps + 1,)`` float64 array of mean costs.
+
+    Raises:
+        ValueError: no episodes, ``steps < 0``, or a row without a ``"per_step"`` trace of the cost.
+
+    Examples:
+        >>> rows = [{"per_step": {"chamfer_distance": [2.0, 1.0, 3.0]}},
+        ...         {"per_step": {"chamfer_distance": [2.0, 0.0]}}]     # ended after one step
+        >>> cost_by_step(rows, ["chamfer_distance"], 2).tolist()
+        [2.0, 0.5, 1.5]
+    """
+    if len(episodes) == 0:
+        raise ValueError("episodes: expected at least one episode row, got none")
+    if steps < 0:
+        raise ValueError(f"steps: expected >= 0, got {steps}")
+    name = cost_metric_name(metrics)
+    source = name[len("1 - "):] if name.startswith("1 - ") else name
+    out = np.empty((len(episodes), steps + 1), dtype=np.float64)
+    for i, ep in enumerate(episodes):
+        trace = ep.get("per_step", {}).get(source) if isinstance(ep.get("per_step"), Mapping) else None
+        if not trace:
+            raise ValueError(f"episodes[{i}]: no 'per_step' trace of {source!r} (the cost {name!r})")
+        values = np.asarray(trace[: steps + 1], dtype=np.float64)
+        out[i, : values.size] = values
+        out[i, values.size:] = values[-1]
+    if source != name:
+        out = 1.0 - out
+    return out.mean(axis=0)
+
+
+def step_table(results: Mapping[str, Mapping], metrics: Sequence[str], steps: int, *,
+               reference: str = "No-op") -> str:
+    """A Markdown table of each method's mean cost after each step, as a ratio to the ``reference`` cost.
+
+    Rows are the methods of ``results`` whose episodes carry ``"per_step"`` traces (others are left out);
+    the ``reference`` row is the start states' cost (``1`` in every column by definition, so it is not
+    shown), and every cell is ``mean cost after step k / mean No-op cost``.
+
+    Examples:
+        >>> results = {"MPC": {"episodes": [{"per_step": {"chamfer_distance": [2.0, 1.0, 3.0]}}]},
+        ...            "No-op": {"episodes": [{"per_step": {"chamfer_distance": [2.0]}}]}}
+        >>> print(step_table(results, ["chamfer_distance"], 2))
+        | method | CD / No-op after step 1 | 2 |
+        |---|---|---|
+        | MPC | 0.50 | 1.50 |
+    """
+    if reference not in results:
+        raise ValueError(f"results: no {reference!r} row to divide by; it has {sorted(results)}")
+    base = cost_by_step(results[reference]["episodes"], metrics, 0)[0]
+    if base == 0:
+        raise ValueError(f"results[{reference!r}]: the mean start cost is 0, no ratio to it")
+    cost = short_name(cost_metric_name(metrics))
+    lines = ["| method | " + " | ".join([f"{cost} / {reference} after step 1", *map(str, range(2, steps + 1))]) + " |",
+             "|---|" + "---|" * steps]
+    for method, entry in results.items():
+        episodes = entry.get("episodes") or []
+        if method == reference or not episodes or not all("per_step" in ep for ep in episodes):
+            continue
+        ratios = cost_by_step(episodes, metrics, steps)[1:] / base
+        lines.append(f"| {method} | " + " | ".join(f"{r:.2f}" for r in ratios) + " |")
+    return "\n".join(lines)

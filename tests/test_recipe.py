@@ -132,6 +132,11 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
         # the No-op row of an episode is its start state, the same for every method of that seed
         assert noop[i]["chamfer_distance"] == episode["start_chamfer_distance"]
         assert noop[i]["steps"] == 0 and noop[i]["actions"] == []
+        # the trace starts at the start state and ends at the final state, one entry per step taken
+        trace = episode["per_step"]["chamfer_distance"]
+        assert len(trace) == episode["steps"] + 1
+        assert trace[0] == episode["start_chamfer_distance"] and trace[-1] == episode["chamfer_distance"]
+        assert noop[i]["per_step"]["chamfer_distance"] == [episode["start_chamfer_distance"]]
         assert abs(payload["methods"]["Random"]["episodes"][i]["start_soft_iou"] - episode["start_soft_iou"]) < 1e-6
     for method in ("DeformNet", "Random", "Oracle (iCEM on the true simulator)"):
         reduction = payload["methods"][method]["reduction"]
@@ -142,6 +147,9 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     assert "| DeformNet |" in table and "| Random |" in table and "CD (x100)" in table
     assert "| No-op |" in table and "removed of No-op cost (CD)" in table
     assert "2 episodes, seed 1000" in table
+    # and the cost after each of the 3 steps, as a ratio to the No-op cost, one row per acting method
+    assert "| method | CD / No-op after step 1 | 2 | 3 |" in table
+    assert "| DeformNet | " in table.split("after each step")[1] and "| No-op |" not in table.split("after each step")[1]
     stages = {"collect_random", "representation", "dynamics", "collect_mpc", "evaluate", "diagnostics"}
     assert set(payload["stages"]["seconds"]) == stages and set(payload["stages"]["peak_rss_mb"]) == stages
     # one entry of learning diagnostics per training round, each rung against its baseline

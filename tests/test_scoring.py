@@ -199,3 +199,19 @@ def test_results_table_rejects_missing_summaries():
 def test_docstring_examples_run():
     result = doctest.testmod(scoring_module)
     assert result.attempted >= 10 and result.failed == 0
+
+
+def test_cost_by_step_holds_an_ended_episode_at_its_last_value_and_names_a_missing_trace():
+    from deformnet_rl.scoring import cost_by_step, step_table
+
+    rows = [{"per_step": {"soft_iou": [0.2, 0.6, 0.4]}}, {"per_step": {"soft_iou": [0.4, 1.0]}}]
+    # the cost of a SIoU task is 1 - SIoU; the second episode ended (its goal reached) after one step
+    np.testing.assert_allclose(cost_by_step(rows, ["soft_iou"], 2), [0.7, 0.2, 0.3])
+    with pytest.raises(ValueError, match=r"episodes\[0\]: no 'per_step' trace of 'chamfer_distance'"):
+        cost_by_step([{"chamfer_distance": 0.1}], ["chamfer_distance"], 1)
+    with pytest.raises(ValueError, match="no 'No-op' row"):
+        step_table({"MPC": {"episodes": rows}}, ["soft_iou"], 2)
+    table = step_table({"MPC": {"episodes": rows}, "No-op": {"episodes": [{"per_step": {"soft_iou": [0.2]}},
+                                                                          {"per_step": {"soft_iou": [0.4]}}]}},
+                       ["soft_iou"], 2)
+    assert table.splitlines()[-1] == "| MPC | 0.29 | 0.43 |"  # 0.2 / 0.7 and 0.3 / 0.7

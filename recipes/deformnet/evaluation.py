@@ -14,7 +14,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_policy,
     method_label,
 )
-from deformnet_rl.scoring import cost_of, cost_reduction, results_table, summarise
+from deformnet_rl.scoring import cost_of, cost_reduction, results_table, step_table, summarise
 
 __all__ = ["check_same_start_states", "compare_methods", "compare_policies", "evaluate_checkpoint", "evaluate_policy", "noop_episodes",
            "save_episode_strip", "save_model_figures"]
@@ -29,8 +29,9 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
 
     Returns:
         ``(episodes, trajectories)``: per episode the env's metrics after its last step (plus ``steps``,
-        ``success``, ``unstable``, ``actions``) and at its start state (``start_<metric>``,
-        ``start_success``), and per episode the ``(T+1, V, H, W, 3)`` views and the goal's views.
+        ``success``, ``unstable``, ``actions``), at its start state (``start_<metric>``,
+        ``start_success``) and after every step (``per_step``: metric -> its start value, then one value
+        per step), and per episode the ``(T+1, V, H, W, 3)`` views and the goal's views.
     """
     stateful = policy is not None and hasattr(policy, "make_tensordict_primer")
     run_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if stateful else env
@@ -47,6 +48,9 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
         # the No-op baseline of this seed
         row.update({f"start_{name}": float(first[name]) for name in ENV_METRICS},
                    start_success=bool(first["success"]))
+        # the metrics at the start and after every step: which step helps and which undoes it
+        row["per_step"] = {name: [float(first[name]), *td["next", name].reshape(-1).tolist()]
+                           for name in ENV_METRICS}
         results.append(row)
         views = torch.cat([td["rgb"][:1], td["next", "rgb"]], dim=0).numpy()
         trajectories.append({"views": views, "goal": td["goal_rgb"][0].numpy(), "metrics": row})
@@ -56,7 +60,8 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
 def noop_episodes(episodes: list[dict]) -> list[dict]:
     """The No-op baseline of evaluated episodes: each episode's start state, as an episode row."""
     return [{**{name: ep[f"start_{name}"] for name in ENV_METRICS}, "steps": 0, "success": ep["start_success"],
-             "unstable": False, "actions": []} for ep in episodes]
+             "unstable": False, "actions": [], "per_step": {name: [ep[f"start_{name}"]] for name in ENV_METRICS}}
+            for ep in episodes]
 
 
 def check_same_start_states(results: dict, *, atol: float = 1e-6) -> None:
@@ -133,6 +138,9 @@ def compare_policies(cfg, env, policies: dict, *, strips_dir: Path | None = None
         results[name] = {"summary": summarise(episodes, metrics, cfg.task.table_scale), "episodes": episodes,
                          "reduction": {**reduction, "cost_metric": cost_name}}
     table = results_table(results, metrics, cost_name, num_episodes=cfg.evaluation.episodes, seed=seed)
+    if cfg.env.max_steps > 1:
+        table += ("\n\nMean cost after each step, divided by the No-op cost (the same episodes):\n\n"
+                  + step_table(results, metrics, cfg.env.max_steps))
     return results, table
 
 
