@@ -565,3 +565,33 @@ def test_icem_names_missing_model_inputs():
     planner = ICEMPlanner(env, 5, 2, 8, 2)
     with pytest.raises(KeyError, match="observation"):
         planner(TensorDict({}, batch_size=[]))
+
+
+class _NoisyWhenPositive(nn.Module):
+    """A one-step bandit: expected reward -a^2 (best at a = 0), noise of std 3 relu(a) on the reward."""
+
+    def forward(self, observation, action):
+        a = action[..., :1]
+        reward = -(a**2) + 3.0 * torch.relu(a) * torch.randn_like(a)
+        return observation, reward
+
+
+def test_particles_rank_candidates_by_their_mean_return_not_a_lucky_draw():
+    base = PointMassEnv(action_low=[-1.0], action_high=[1.0])
+    env = _env_like(base, _NoisyWhenPositive())
+    chosen = {}
+    for particles in (1, 256):
+        torch.manual_seed(0)
+        planner = ICEMPlanner(env, 1, 3, 64, 8, num_particles=particles, seed=0)
+        chosen[particles] = torch.stack([planner.plan(env.reset())["action_sequence"][0, 0] for _ in range(10)])
+    # one draw per candidate: the best "return" is a noisy positive action (0.89 measured); 256 draws
+    # average the noise out towards a = 0 (0.17 measured)
+    assert float(chosen[1].mean()) > 0.6
+    assert float(chosen[256].abs().mean()) < 0.3
+    # on a deterministic env every particle is the same rollout: the same plan as one particle
+    det = _asym_point_mass()
+    one = ICEMPlanner(det, 5, 3, 32, 4, seed=1).plan(det.reset())
+    four = ICEMPlanner(det, 5, 3, 32, 4, num_particles=4, seed=1).plan(det.reset())
+    torch.testing.assert_close(one["action_sequence"], four["action_sequence"])
+    with pytest.raises(ValueError, match="num_particles"):
+        ICEMPlanner(det, 5, 3, 32, 4, num_particles=0)

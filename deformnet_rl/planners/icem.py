@@ -235,13 +235,18 @@ class ICEMPlanner(MPCPlannerBase):
             for every batch element (paper: plan until the predicted reward exceeds a threshold).
         model_keys (sequence of NestedKey, optional): input entries copied into the rollouts; defaults to
             the env's observation and state spec keys.
+        num_particles (int): rollouts per candidate on a stochastic model env, whose mean return ranks the
+            candidate (the trajectory sampling of PETS, Chua et al. 2018; mbrl-lib's ``num_particles``).
+            A candidate whose predicted outcome spreads scores below one the model is sure of, and one
+            lucky draw no longer wins the ranking. Default ``1``; the cost per call grows ``num_particles``
+            times. On a deterministic env every particle is the same rollout.
         seed (int, optional): seed of the planner's generator; if ``None`` it is drawn from torch's global
             RNG at construction, so ``torch.manual_seed`` makes runs reproducible.
 
     Attributes:
         last_num_iterations (int): iterations run by the last call (fewer with an early stop).
         last_num_trajectories (int): imagined trajectories sampled by the last call, per batch element
-            (gradient-step rollouts excluded).
+            (gradient-step rollouts excluded; candidates, each rolled out ``num_particles`` times).
         last_num_gradient_rollouts (int): trajectories rolled out (with a backward pass each but the last)
             by the gradient step of the last call, per batch element.
 
@@ -289,6 +294,7 @@ class ICEMPlanner(MPCPlannerBase):
         grad_candidates: int = 1,
         return_threshold: float | None = None,
         model_keys: Sequence[NestedKey] | None = None,
+        num_particles: int = 1,
         seed: int | None = None,
     ):
         self._check_env(env)
@@ -323,6 +329,7 @@ class ICEMPlanner(MPCPlannerBase):
         if grad_optimizer not in ("adam", "sgd"):
             raise ValueError(f"grad_optimizer: expected 'adam' or 'sgd', got {grad_optimizer!r}")
         self.grad_candidates = _check_positive_int(grad_candidates, "grad_candidates")
+        self.num_particles = _check_positive_int(num_particles, "num_particles")
         if grad_candidates > top_k:
             raise ValueError(f"grad_candidates: expected <= top_k ({top_k}), got {grad_candidates}")
         if return_threshold is not None and math.isnan(return_threshold):
@@ -440,7 +447,12 @@ class ICEMPlanner(MPCPlannerBase):
         """Predicted returns ``(*B, n)`` float64 of ``actions (*B, n, H, *A)`` from states ``root (*B)``."""
         batch = root.batch_size
         n = actions.shape[len(batch)]
-        td = root.unsqueeze(-1).expand(*batch, n).clone()
+        P = self.num_particles
+        if P > 1:
+            # each candidate rolled out P times side by side (PETS's particles); the model env draws its
+            # own samples per row, and the return is their mean
+            actions = actions.repeat_interleave(P, dim=len(batch))
+        td = root.unsqueeze(-1).expand(*batch, n * P).clone()
         policy = _ActionSequenceSetter(actions, self.env.action_key, len(self._action_shape))
         rollout = self.env.rollout(
             max_steps=self.planning_horizon,
@@ -460,7 +472,8 @@ class ICEMPlanner(MPCPlannerBase):
             reward = rollout.get(self.reward_key)
         # float64: float32 sums of large-magnitude rewards lose the differences that rank candidates.
         ret = reward.to(torch.float64).sum(time_dim)
-        return ret.reshape(*batch, n, -1).sum(-1)
+        ret = ret.reshape(*batch, n * P, -1).sum(-1)
+        return ret.reshape(*batch, n, P).mean(-1) if P > 1 else ret
 
     @staticmethod
     def _rank_key(returns: torch.Tensor) -> torch.Tensor:

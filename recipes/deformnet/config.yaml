@@ -120,6 +120,9 @@ planning:
   init_std: 0.5              # iCEM initial std, fraction of the action half-range (ICEMPlanner's init_std)
   bound_handling: clip       # clip | project: how iCEM's samples meet the action bounds (ICEMPlanner)
   return_threshold: null     # stop planning early once the predicted return exceeds it
+  particles: 1               # rollouts of each candidate through the stochastic RSSM, averaged (PETS's
+                             # particles; ICEMPlanner's num_particles): a candidate whose outcome the model is
+                             # unsure of scores lower
   seed: null                 # the planner's generator seed (null: the run's seed); vary it to see the closed loop's spread on one model
   # embedding_distance: -|e^ - e_g| summed over the plan (measured best here, README "Does it learn?") |
   # sum: summed reward-head predictions | terminal: the reward head's cost of the final state (eq. 1)

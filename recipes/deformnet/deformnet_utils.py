@@ -385,7 +385,8 @@ def make_planner(cfg: DictConfig, world_model: DeformNetWorldModel | LatentDynam
     if cfg.planner == "icem":
         return ICEMPlanner(latent_env, p.horizon, p.optim_steps, p.num_candidates, p.top_k,
                            grad_steps=p.gradient_steps, return_threshold=p.return_threshold,
-                           init_std=p.init_std, bound_handling=p.bound_handling, seed=planner_seed(cfg))
+                           init_std=p.init_std, bound_handling=p.bound_handling, num_particles=p.particles,
+                           seed=planner_seed(cfg))
     if cfg.planner == "cem":
         return CEMPlanner(latent_env, p.horizon, p.optim_steps, p.num_candidates, p.top_k)
     if cfg.planner == "mppi":
