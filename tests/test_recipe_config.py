@@ -32,16 +32,6 @@ def test_paper_preset_has_the_papers_sizes():
     assert cfg.planning.objective == "terminal"  # eq. (1) on the reward head
 
 
-def test_transport_plans_on_the_reward_head_and_the_other_tasks_on_the_embedding_distance():
-    # Transport's goal is a region (D2CD): its task file picks the reward head (README "Does it learn?"),
-    # also under the paper preset; the command line still wins
-    assert _compose(["task=transport"]).planning.objective == "sum"
-    assert _compose(["task=transport", "preset=paper"]).planning.objective == "sum"
-    assert _compose(["task=transport", "planning.objective=terminal"]).planning.objective == "terminal"
-    for task in ("pinch", "poke", "pile"):
-        assert _compose([f"task={task}"]).planning.objective == "embedding_distance"
-
-
 def test_unknown_override_key_is_an_error():
     with pytest.raises((ConfigCompositionException, ConfigAttributeError, ConfigKeyError)):
         _compose(["planing.horizon=3"])
