@@ -138,7 +138,8 @@ def compare_policies(cfg, env, policies: dict, *, strips_dir: Path | None = None
         results[name] = {"summary": summarise(episodes, metrics, cfg.task.table_scale), "episodes": episodes,
                          "reduction": {**reduction, "cost_metric": cost_name}}
     table = results_table(results, metrics, cost_name, num_episodes=cfg.evaluation.episodes, seed=seed)
-    if cfg.env.max_steps > 1:
+    # per-step ratios need a positive No-op cost (start states that already meet the goal have none)
+    if cfg.env.max_steps > 1 and float(np.mean(noop_costs)) > 0:
         table += ("\n\nMean cost after each step, divided by the No-op cost (the same episodes):\n\n"
                   + step_table(results, metrics, cfg.env.max_steps))
         if strips_dir is not None:
