@@ -29,7 +29,7 @@ import numpy as np
 from hydra import compose, initialize_config_module
 
 from deformnet_recipes.deformnet import deformnet
-from deformnet_rl.scoring import cost_by_step, cost_of
+from deformnet_rl.scoring import cost_of, step_ratios
 
 TARGETS = {
     ("synthetic_poke", "cpu"): {"ratio": 0.5, "episodes": 20, "seconds": 600.0},
@@ -67,10 +67,9 @@ def report(task: str, preset: str, out: dict) -> bool:
         ci = f"{red['mean']:+.2f} [{red['low']:+.2f}, {red['high']:+.2f}]" if red and method != "No-op" else "—"
         print(f"| {method} | {cost:.5f} | {ratios[method]:.2f} | {ci} |")
     steps = int(cfg.env.max_steps)
-    for method, r in results.items():
-        if method != "No-op" and steps > 1 and all("per_step" in e for e in r["episodes"]):
-            after = cost_by_step(r["episodes"], metrics, steps)[1:] / noop_cost
-            print(f"{method}: cost after step 1..{steps} / No-op: " + ", ".join(f"{x:.2f}" for x in after))
+    if steps > 1 and noop_cost > 0:
+        for method, r_k in step_ratios(results, metrics, steps).items():
+            print(f"{method}: cost after step 1..{steps} / No-op: " + ", ".join(f"{x:.2f}" for x in r_k[1:]))
     if out["diagnostics"]:
         last = out["diagnostics"][-1]
         keys = ["nerf/object_psnr", "nerf/object_psnr_background", "nerf/mask_iou", "encoder/embedding_cd_spearman",

@@ -25,7 +25,9 @@ __all__ = [
     "cost_of",
     "cost_by_step",
     "cost_reduction",
+    "cost_source",
     "results_table",
+    "step_ratios",
     "step_table",
     "short_name",
     "summarise",
@@ -187,6 +189,16 @@ def cost_metric_name(metrics: Sequence[str]) -> str:
                      f"{[*_COSTS, *_SCORES]}")
 
 
+def cost_source(cost_name: str) -> str:
+    """The metric a cost named by :func:`cost_metric_name` is read from.
+
+    Examples:
+        >>> cost_source("chamfer_distance"), cost_source("1 - soft_iou")
+        ('chamfer_distance', 'soft_iou')
+    """
+    return cost_name[len("1 - "):] if cost_name.startswith("1 - ") else cost_name
+
+
 def cost_of(episode_row: Mapping, metrics: Sequence[str]) -> tuple[str, float]:
     """The cost of one episode row: the task's first cost-like metric.
 
@@ -212,7 +224,7 @@ def cost_of(episode_row: Mapping, metrics: Sequence[str]) -> tuple[str, float]:
         ('1 - soft_iou', 0.25)
     """
     name = cost_metric_name(metrics)
-    source = name[len("1 - "):] if name.startswith("1 - ") else name
+    source = cost_source(name)
     if source not in episode_row:
         raise ValueError(f"episode_row: no {source!r} entry for the cost {name!r}; the row has {sorted(episode_row)}")
     value = float(episode_row[source])
@@ -350,7 +362,6 @@ def results_table(results: Mapping[str, Mapping], metrics: Sequence[str], cost_m
     return "\n".join(lines)
 
 
-
 # ------------------------------------------------------------------------------------- cost by step
 def cost_by_step(episodes: Sequence[Mapping], metrics: Sequence[str], steps: int) -> np.ndarray:
     """Mean cost over episodes at the start (index 0) and after each of ``steps`` steps.
@@ -382,10 +393,10 @@ def cost_by_step(episodes: Sequence[Mapping], metrics: Sequence[str], steps: int
     if steps < 0:
         raise ValueError(f"steps: expected >= 0, got {steps}")
     name = cost_metric_name(metrics)
-    source = name[len("1 - "):] if name.startswith("1 - ") else name
+    source = cost_source(name)
     out = np.empty((len(episodes), steps + 1), dtype=np.float64)
     for i, ep in enumerate(episodes):
-        trace = ep.get("per_step", {}).get(source) if isinstance(ep.get("per_step"), Mapping) else None
+        trace = (ep.get("per_step") or {}).get(source)
         if not trace:
             raise ValueError(f"episodes[{i}]: no 'per_step' trace of {source!r} (the cost {name!r})")
         values = np.asarray(trace[: steps + 1], dtype=np.float64)
@@ -394,6 +405,33 @@ def cost_by_step(episodes: Sequence[Mapping], metrics: Sequence[str], steps: int
     if source != name:
         out = 1.0 - out
     return out.mean(axis=0)
+
+
+def step_ratios(results: Mapping[str, Mapping], metrics: Sequence[str], steps: int, *,
+                reference: str = "No-op") -> dict[str, np.ndarray]:
+    """Each method's :func:`cost_by_step` (start and after every step) divided by the ``reference``'s
+    mean start cost; the methods whose episodes carry ``"per_step"`` traces, the reference left out.
+
+    Raises:
+        ValueError: no ``reference`` row, or its mean start cost is 0.
+
+    Examples:
+        >>> results = {"MPC": {"episodes": [{"per_step": {"chamfer_distance": [2.0, 1.0, 3.0]}}]},
+        ...            "No-op": {"episodes": [{"per_step": {"chamfer_distance": [2.0]}}]}}
+        >>> {k: v.tolist() for k, v in step_ratios(results, ["chamfer_distance"], 2).items()}
+        {'MPC': [1.0, 0.5, 1.5]}
+    """
+    if reference not in results:
+        raise ValueError(f"results: no {reference!r} row to divide by; it has {sorted(results)}")
+    base = cost_by_step(results[reference]["episodes"], metrics, 0)[0]
+    if base == 0:
+        raise ValueError(f"results[{reference!r}]: the mean start cost is 0, no ratio to it")
+    ratios = {}
+    for method, entry in results.items():
+        episodes = entry.get("episodes") or []
+        if method != reference and episodes and all("per_step" in ep for ep in episodes):
+            ratios[method] = cost_by_step(episodes, metrics, steps) / base
+    return ratios
 
 
 def step_table(results: Mapping[str, Mapping], metrics: Sequence[str], steps: int, *,
@@ -412,18 +450,9 @@ def step_table(results: Mapping[str, Mapping], metrics: Sequence[str], steps: in
         |---|---|---|
         | MPC | 0.50 | 1.50 |
     """
-    if reference not in results:
-        raise ValueError(f"results: no {reference!r} row to divide by; it has {sorted(results)}")
-    base = cost_by_step(results[reference]["episodes"], metrics, 0)[0]
-    if base == 0:
-        raise ValueError(f"results[{reference!r}]: the mean start cost is 0, no ratio to it")
+    ratios = step_ratios(results, metrics, steps, reference=reference)
     cost = short_name(cost_metric_name(metrics))
     lines = ["| method | " + " | ".join([f"{cost} / {reference} after step 1", *map(str, range(2, steps + 1))]) + " |",
              "|---|" + "---|" * steps]
-    for method, entry in results.items():
-        episodes = entry.get("episodes") or []
-        if method == reference or not episodes or not all("per_step" in ep for ep in episodes):
-            continue
-        ratios = cost_by_step(episodes, metrics, steps)[1:] / base
-        lines.append(f"| {method} | " + " | ".join(f"{r:.2f}" for r in ratios) + " |")
+    lines += [f"| {method} | " + " | ".join(f"{r:.2f}" for r in r_k[1:]) + " |" for method, r_k in ratios.items()]
     return "\n".join(lines)

@@ -20,7 +20,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from deformnet_rl.scoring import cost_by_step, cost_metric_name  # noqa: E402
+from deformnet_rl.scoring import cost_metric_name, cost_source, step_ratios  # noqa: E402
 
 
 def _task_metrics(entry: dict) -> list[str]:
@@ -28,7 +28,7 @@ def _task_metrics(entry: dict) -> list[str]:
     name = (entry.get("reduction") or {}).get("cost_metric")
     if name is None:
         raise SystemExit("metrics.json: the method has no 'reduction' entry naming its cost metric")
-    return [name[len("1 - "):] if name.startswith("1 - ") else name]
+    return [cost_source(name)]
 
 
 def main() -> None:
@@ -54,8 +54,7 @@ def main() -> None:
                              "recorded); re-run `deformnet-rl evaluate checkpoint=...`")
         metrics = _task_metrics(methods[method])
         steps = max(len(ep["per_step"][metrics[0]]) for ep in episodes) - 1
-        base = cost_by_step(methods["No-op"]["episodes"], metrics, 0)[0]
-        ratios = cost_by_step(episodes, metrics, steps) / base
+        ratios = step_ratios({method: methods[method], "No-op": methods["No-op"]}, metrics, steps)[method]
         ax.plot(range(steps + 1), ratios, marker="o",
                 label=f"{label} ({cost_metric_name(metrics)}, {len(episodes)} episodes)")
         print(f"{label}: {method} cost / No-op at the start and after each step: "

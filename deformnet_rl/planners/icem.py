@@ -472,8 +472,7 @@ class ICEMPlanner(MPCPlannerBase):
             reward = rollout.get(self.reward_key)
         # float64: float32 sums of large-magnitude rewards lose the differences that rank candidates.
         ret = reward.to(torch.float64).sum(time_dim)
-        ret = ret.reshape(*batch, n * P, -1).sum(-1)
-        return ret.reshape(*batch, n, P).mean(-1) if P > 1 else ret
+        return ret.reshape(*batch, n, P, -1).sum(-1).mean(-1)
 
     @staticmethod
     def _rank_key(returns: torch.Tensor) -> torch.Tensor:

@@ -14,7 +14,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_policy,
     method_label,
 )
-from deformnet_rl.scoring import cost_by_step, cost_of, cost_reduction, results_table, step_table, summarise
+from deformnet_rl.scoring import cost_of, cost_reduction, results_table, step_ratios, step_table, summarise
 
 __all__ = ["check_same_start_states", "compare_methods", "compare_policies", "evaluate_checkpoint", "evaluate_policy", "noop_episodes",
            "save_episode_strip", "save_step_figure", "save_model_figures"]
@@ -143,29 +143,26 @@ def compare_policies(cfg, env, policies: dict, *, strips_dir: Path | None = None
         table += ("\n\nMean cost after each step, divided by the No-op cost (the same episodes):\n\n"
                   + step_table(results, metrics, cfg.env.max_steps))
         if strips_dir is not None:
-            save_step_figure(results, metrics, cfg.env.max_steps, Path(strips_dir) / "cost_by_step.png", logger=logger)
+            save_step_figure(step_ratios(results, metrics, cfg.env.max_steps), cost_name, cfg.evaluation.episodes,
+                             Path(strips_dir) / "cost_by_step.png", logger=logger)
     return results, table
 
 
-def save_step_figure(results: dict, metrics, steps: int, path: Path, *, logger=None) -> Path:
+def save_step_figure(ratios: dict, cost_name: str, episodes: int, path: Path, *, logger=None) -> Path:
     """``cost_by_step.png``: each method's mean cost at the start and after every step, divided by the
-    No-op cost (:func:`deformnet_rl.scoring.cost_by_step`); the No-op line is 1."""
+    No-op cost (``ratios``: :func:`deformnet_rl.scoring.step_ratios`); the No-op line is 1."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    base = cost_by_step(results["No-op"]["episodes"], metrics, 0)[0]
     fig, ax = plt.subplots(figsize=(5, 3.2))
     ax.axhline(1.0, color="0.5", linestyle="--", label="No-op")
-    for name, entry in results.items():
-        episodes = entry["episodes"]
-        if name == "No-op" or not episodes or not all("per_step" in ep for ep in episodes):
-            continue
-        ax.plot(range(steps + 1), cost_by_step(episodes, metrics, steps) / base, marker="o", label=name)
+    for name, r in ratios.items():
+        ax.plot(range(len(r)), r, marker="o", label=name)
     ax.set_xlabel("step")
-    ax.set_ylabel(f"mean {cost_of(results['No-op']['episodes'][0], metrics)[0]} / No-op")
-    ax.set_title(f"cost after each step ({len(results['No-op']['episodes'])} episodes)", fontsize=9)
+    ax.set_ylabel(f"mean {cost_name} / No-op")
+    ax.set_title(f"cost after each step ({episodes} episodes)", fontsize=9)
     ax.legend(fontsize=7)
     return save_figure(fig, path, "evaluation/cost_by_step", logger=logger)
 
