@@ -24,6 +24,7 @@ __all__ = [
     "cost_metric_name",
     "cost_of",
     "cost_by_step",
+    "gate_replay",
     "cost_reduction",
     "cost_source",
     "results_table",
@@ -405,6 +406,50 @@ def cost_by_step(episodes: Sequence[Mapping], metrics: Sequence[str], steps: int
     if source != name:
         out = 1.0 - out
     return out.mean(axis=0)
+
+
+def gate_replay(episodes: Sequence[Mapping], metrics: Sequence[str], margin: float) -> dict:
+    """Replay the stop gate on episodes evaluated with its gain logged (``planning.stop_margin=-inf``).
+
+    Each row carries ``per_step`` (the cost's trace) and ``predicted_gain`` (the model's gain at every
+    decision). A gate with ``margin`` ends an episode before the first decision whose gain is ``<= margin``,
+    so its final cost is the trace's value at that decision; the policy's choices up to there are the same
+    (it acts the same until it stops), so the replay is what the gated run gives, without re-running the
+    simulator. Use it to see what the gate does, not to pick a margin on the goals it is scored on.
+
+    Returns:
+        dict with ``costs`` (per episode, the gated final cost), ``steps`` (steps it kept),
+        ``agreement`` (over executed decisions, the fraction where the predicted gain's sign matches the true
+        change of the cost, a decrease being a gain; ``nan`` without decisions) and ``decisions``.
+
+    Raises:
+        ValueError: a row without ``predicted_gain`` or without the cost's trace.
+
+    Examples:
+        >>> rows = [{"per_step": {"chamfer_distance": [2.0, 1.0, 3.0]}, "predicted_gain": [0.5, -0.1]}]
+        >>> out = gate_replay(rows, ["chamfer_distance"], 0.0)
+        >>> out["costs"], out["steps"], out["agreement"]
+        ([1.0], [1], 1.0)
+    """
+    name = cost_metric_name(metrics)
+    source = cost_source(name)
+    costs, kept, agree, decisions = [], [], 0, 0
+    for i, ep in enumerate(episodes):
+        gains = ep.get("predicted_gain")
+        trace = (ep.get("per_step") or {}).get(source)
+        if gains is None or not trace:
+            raise ValueError(f"episodes[{i}]: needs 'predicted_gain' and a 'per_step' trace of {source!r}; evaluate "
+                             "with planning.stop_margin=-inf to log the gain")
+        cost = [1.0 - v for v in trace] if source != name else list(trace)
+        stop = next((k for k, g in enumerate(gains) if g <= margin), len(cost) - 1)
+        stop = min(stop, len(cost) - 1)
+        costs.append(float(cost[stop]))
+        kept.append(stop)
+        for k in range(min(len(gains), len(cost) - 1)):
+            decisions += 1
+            agree += (gains[k] > 0) == (cost[k + 1] < cost[k])
+    return {"costs": costs, "steps": kept, "agreement": agree / decisions if decisions else float("nan"),
+            "decisions": decisions}
 
 
 def step_ratios(results: Mapping[str, Mapping], metrics: Sequence[str], steps: int, *,

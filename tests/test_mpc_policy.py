@@ -194,3 +194,57 @@ def test_policy_runs_with_the_pointnet_encoder_in_a_collector():
     data = _collect(policy, frames=5)
     assert data["embedding"].shape == (5, 12) and data["goal_embedding"].shape == (5, 12)
     assert ((data["action"] >= SPEC.space.low) & (data["action"] <= SPEC.space.high)).all()
+
+
+def _gated(objective, stop_margin, **kwargs):
+    model = DeformNetWorldModel(E, A, belief_dim=8, hidden_dim=16, num_categoricals=4, num_classes=4,
+                                imagine_mode="mode")
+    planner = CEMPlanner(DeformNetLatentEnv(model, SPEC, objective=objective), planning_horizon=2, optim_steps=2,
+                         num_candidates=8, top_k=2)
+    return model, DeformNetMPCPolicy(_encoder(), model, planner, stop_margin=stop_margin, **kwargs)
+
+
+@pytest.mark.parametrize("objective", ["embedding_distance", "sum", "terminal"])
+@pytest.mark.parametrize("episode_start", [True, False])
+def test_stop_gate_writes_the_models_gain_of_the_chosen_action_and_stops_by_the_margin(objective, episode_start):
+    torch.manual_seed(0)
+    obs = TensorDict({"point_cloud": torch.rand(N, 6), "goal_point_cloud": torch.rand(N, 6)}, [])
+    model, policy = _gated(objective, float("-inf"))
+    if not episode_start:  # a step within an episode: a carried latent and is_init=False
+        obs.update({"state": torch.randn(model.state_dim).softmax(-1), "belief": torch.randn(model.belief_dim),
+                    "previous_action": torch.zeros(A), "is_init": torch.tensor([False])})
+    torch.manual_seed(1)  # CEM samples from torch's global generator: the same seed, the same action
+    out = policy(obs.clone())
+    assert out["predicted_gain"].shape == (1,) and not bool(out["stop"])
+    # the gain by hand: the most likely prior step (imagine_mode="mode") from the posterior after the action
+    with torch.no_grad():
+        state, belief, goal, action = out["state"], out["belief"], out["goal_embedding"], out["action"]
+        logits, next_belief = model.prior._belief_and_logits(state, belief, action)
+        next_state = model.prior_mode(logits)
+        if objective == "embedding_distance":
+            # the encoder's embedding at an episode start, the head's decoding of the posterior within one
+            now = out["embedding"] if episode_start else model.embedding_predictor(belief, state)
+            expected = ((now - goal).norm(dim=-1, keepdim=True)
+                        - (model.embedding_predictor(next_belief, next_state) - goal).norm(dim=-1, keepdim=True))
+        else:
+            expected = (model.reward_predictor(next_belief, next_state, goal)
+                        - model.reward_predictor(belief, state, goal))
+    torch.testing.assert_close(out["predicted_gain"], expected)
+    # the same gain against a margin above it stops, below it does not
+    gain = float(expected)
+    for margin, stops in ((gain + 1e-3, True), (gain - 1e-3, False)):
+        policy.stop_margin = margin
+        torch.manual_seed(1)
+        again = policy(obs.clone())
+        torch.testing.assert_close(again["action"], out["action"])
+        assert bool(again["stop"]) is stops
+
+
+def test_stop_gate_is_off_by_default_and_checks_its_arguments():
+    _, _, policy = _parts()
+    assert "stop" not in policy(TensorDict({"point_cloud": torch.rand(N, 6),
+                                            "goal_point_cloud": torch.rand(N, 6)}, [])).keys()
+    with pytest.raises(ValueError, match="stop_margin: expected a float or None, got nan"):
+        _gated("sum", float("nan"))
+    with pytest.raises(ValueError, match="gain_particles: expected an int >= 1, got 0"):
+        _gated("sum", 0.0, gain_particles=0)

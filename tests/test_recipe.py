@@ -337,3 +337,39 @@ def test_a_worker_that_dies_mid_collection_is_an_error_and_what_was_stored_is_ch
                 parallel=(2, functools.partial(_dying_worker_env, cfg, 2 * steps + 1), None, 0, cfg))
     assert saves, "nothing was checkpointed before the error"
     assert 0 < progress["collected"] < 8 and len(sequences) == progress["collected"] * steps  # whole trajectories
+
+
+def test_evaluation_ends_an_episode_where_the_policy_stops_and_keeps_the_random_rollout(tmp_path):
+    from tensordict.nn import TensorDictModuleBase
+
+    from deformnet_recipes.deformnet.deformnet_utils import ENV_METRICS, make_env
+    from deformnet_recipes.deformnet.evaluation import evaluate_policy
+
+    cfg = _cfg(tmp_path)
+    env = make_env(cfg, goal_split="test")
+
+    class StopAtSecondStep(TensorDictModuleBase):
+        in_keys, out_keys = ["point_cloud"], ["action", "predicted_gain", "stop"]
+
+        def __init__(self):
+            super().__init__()
+            self.calls = 0
+
+        def forward(self, td):
+            self.calls += 1
+            td.set("action", env.action_spec.zero())
+            td.set("predicted_gain", torch.tensor([1.0 - self.calls]))
+            return td.set("stop", torch.tensor([self.calls == 3]))
+
+    (row,), _ = evaluate_policy(env, StopAtSecondStep(), 1, 5, seed=3)
+    assert row["steps"] == 2 and row["stopped"] and row["predicted_gain"] == [0.0, -1.0, -2.0]
+    for name in ENV_METRICS:  # the episode ends at the state its second step reached
+        assert len(row["per_step"][name]) == 3 and row["per_step"][name][-1] == row[name]
+
+    # no policy: the same random actions and metrics as TorchRL's rollout
+    (random_row,), _ = evaluate_policy(env, None, 1, 3, seed=3)
+    env.set_seed(3)
+    torch.manual_seed(3)
+    td = env.rollout(3, None, break_when_any_done=True, auto_reset=True)
+    assert random_row["actions"] == td["action"].tolist() and "stopped" not in random_row
+    assert random_row["chamfer_distance"] == float(td[-1]["next", "chamfer_distance"])

@@ -67,7 +67,26 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
        ``is_init`` lets a planner with a warm start, like ``ICEMPlanner``,
        drop it at an episode start) to ``planner``;
     5. writes ``action`` and carries the latent to the next step under
-       ``("next", "state")``, ``("next", "belief")``, ``("next", "previous_action")``.
+       ``("next", "state")``, ``("next", "belief")``, ``("next", "previous_action")``;
+    6. with ``stop_margin`` set, writes ``predicted_gain`` ``(*batch, 1)``: how much closer to the goal the
+       model predicts the chosen action brings the state, under the latent env's objective, and ``stop``
+       ``(*batch, 1)`` bool, ``predicted_gain <= stop_margin``: the model expects no improvement from
+       acting, so an episode runner may end the episode here (the primitives have no "do nothing" action;
+       :func:`~deformnet_recipes.deformnet.evaluation.evaluate_policy` honours it, a collector ignores it).
+
+    The gain compares like with like. For ``objective="embedding_distance"`` it is
+    ``|e^(h_t) - g| - |mean_p e^(h'_p) - g|``: the embedding head on the current posterior ``h_t`` against
+    the same head on ``gain_particles`` one-step prior samples ``h'_p`` after the chosen action (their
+    predicted embeddings averaged first, so the spread of the samples does not read as distance). At an
+    episode start (``is_init``) the encoder's embedding ``e_t`` stands in for ``e^(h_t)``: the loss decodes
+    only posteriors reached by a step, and the initial posterior's decoded embedding is off by several times
+    the head's error elsewhere (Pile cpu_long model, held-out frames: 3.1 against 0.46). Elsewhere the head's
+    own output is the fair reference: on Poke's test goals the gate with ``e_t`` throughout got the sign of
+    the true change right on 30% of the steps, with ``e^(h_t)`` on 74% (README). For ``"sum"`` and
+    ``"terminal"`` it is the reward head's mean prediction after the action minus its prediction at the
+    current posterior (at an episode start, the initial posterior, with the same caveat). It is a fresh
+    evaluation of the chosen action: the planner's own best return is the maximum over many noisy
+    candidates and would overstate the gain.
 
     The latent survives between steps through the environment, as for TorchRL's
     recurrent modules: append :meth:`make_tensordict_primer` and an
@@ -87,6 +106,10 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
         embedding_key (NestedKey, optional): defaults to ``"embedding"``.
         goal_embedding_key (NestedKey, optional): defaults to ``"goal_embedding"``.
         action_key (NestedKey, optional): defaults to ``"action"``.
+        stop_margin (float, optional): write ``stop`` when the predicted gain is ``<=`` this (same unit as
+            the objective: embedding distance or reward). ``None`` (default): no gain, no ``stop``;
+            ``-inf``: the gain is written and ``stop`` is never set (to study the gate offline).
+        gain_particles (int, optional): prior samples averaged in the gain. Defaults to ``16``.
 
     Examples:
         >>> import torch
@@ -117,6 +140,8 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
         embedding_key: NestedKey = "embedding",
         goal_embedding_key: NestedKey = "goal_embedding",
         action_key: NestedKey = "action",
+        stop_margin: float | None = None,
+        gain_particles: int = 16,
     ):
         super().__init__()
         if not isinstance(encoder, TensorDictModuleBase):
@@ -128,6 +153,17 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
         if tuple(planner.action_spec.shape) != (world_model.action_dim,):
             raise ValueError(f"planner: its action spec has shape {tuple(planner.action_spec.shape)}, the world "
                              f"model expects ({world_model.action_dim},)")
+        if stop_margin is not None:
+            if not isinstance(stop_margin, (int, float)) or stop_margin != stop_margin:
+                raise ValueError(f"stop_margin: expected a float or None, got {stop_margin!r}")
+            objective = getattr(planner.env, "objective", None)
+            if objective not in ("sum", "terminal", "embedding_distance"):
+                raise ValueError("stop_margin: the gain needs the planner's env to be a DeformNetLatentEnv (with an "
+                                 f"objective), got {type(planner.env).__name__}")
+        if not isinstance(gain_particles, int) or gain_particles < 1:
+            raise ValueError(f"gain_particles: expected an int >= 1, got {gain_particles!r}")
+        self.stop_margin = None if stop_margin is None else float(stop_margin)
+        self.gain_particles = gain_particles
         self.encoder = encoder
         self.world_model = world_model
         self.planner = planner
@@ -143,6 +179,8 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
         self.in_keys = [*encoder_keys, *self.goal_keys.values(), "state", "belief", "previous_action", "is_init"]
         self.out_keys = [embedding_key, goal_embedding_key, "state", "belief", action_key,
                          ("next", "state"), ("next", "belief"), ("next", "previous_action")]
+        if self.stop_margin is not None:
+            self.out_keys += ["predicted_gain", "stop"]
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """The transform that gives the real env zeroed ``state``, ``belief``, ``previous_action`` entries.
@@ -208,4 +246,29 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
         tensordict.set(("next", "state"), state)
         tensordict.set(("next", "belief"), belief)
         tensordict.set(("next", "previous_action"), action)
+        if self.stop_margin is not None:
+            gain = self.predicted_gain(state, belief, goal, action, embedding, is_init)
+            tensordict.set("predicted_gain", gain)
+            tensordict.set("stop", gain <= self.stop_margin)
         return tensordict
+
+    @torch.no_grad()
+    def predicted_gain(self, state: torch.Tensor, belief: torch.Tensor, goal: torch.Tensor,
+                       action: torch.Tensor, embedding: torch.Tensor, is_init: torch.Tensor) -> torch.Tensor:
+        """``(*batch, 1)``: how much closer to ``goal`` the model predicts ``action`` brings the posterior
+        ``(state, belief)`` of the observation embedded as ``embedding`` (``is_init`` ``(*batch, 1)``: an
+        episode start), under the planner env's objective (see the class docstring)."""
+        wm = self.world_model
+        p = self.gain_particles
+
+        def repeat(x: torch.Tensor) -> torch.Tensor:
+            return x.unsqueeze(0).expand(p, *x.shape)
+
+        next_state, next_belief = wm.transition(repeat(state), repeat(belief), repeat(action))
+        if self.planner.env.objective == "embedding_distance":
+            decoded = torch.where(is_init, embedding, wm.embedding_predictor(belief, state))
+            now = (decoded - goal).norm(dim=-1, keepdim=True)
+            after = (wm.embedding_predictor(next_belief, next_state).mean(0) - goal).norm(dim=-1, keepdim=True)
+            return now - after
+        now = wm.reward_predictor(belief, state, goal)
+        return wm.reward_predictor(next_belief, next_state, repeat(goal)).mean(0) - now

@@ -128,6 +128,9 @@ planning:
   # sum: summed reward-head predictions | terminal: the reward head's cost of the final state (eq. 1)
   objective: embedding_distance
   imagine_mode: sample       # sample: prior samples as in training | mode: most likely prior state
+  # the stop gate (DeformNetMPCPolicy): an evaluation episode ends before a step whose action the model predicts
+  # brings the state no closer to the goal than this (objective's unit). null: off; -inf: gain logged, never stops
+  stop_margin: null
 
 evaluation:
   episodes: 2                # closed-loop episodes on the test goals (paper: 100 trajectories)

@@ -459,9 +459,14 @@ def make_policy(cfg: DictConfig, encoder, world_model, env):
     if planner is None:
         return None
     encoder_module = encoder.as_tensordict_module()
+    stop_margin = cfg.planning.stop_margin
     if isinstance(world_model, LatentDynamicsEnsemble):
+        if stop_margin is not None:
+            raise ValueError("planning.stop_margin: the stop gate is DeformNet's (RSSM) only; set it to null for "
+                             f"dynamics.model={cfg.dynamics.model}")
         return LatentMPCPolicy(encoder_module, planner)
-    return DeformNetMPCPolicy(encoder_module, world_model, planner)
+    return DeformNetMPCPolicy(encoder_module, world_model, planner,
+                              stop_margin=None if stop_margin is None else float(stop_margin))
 
 
 class _ActionSpecOnly:

@@ -39,22 +39,58 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
     for i in tqdm(range(episodes), desc=desc, unit="episode"):
         run_env.set_seed(seed + i)
         torch.manual_seed(seed + i)  # the random policy samples the action spec from torch's global generator
-        td = run_env.rollout(max_steps, policy, break_when_any_done=True, auto_reset=True)
-        last, first = td[-1]["next"], td[0]
+        td, first, gains, stopped = _run_episode(run_env, policy, max_steps)
+        last = td[-1]["next"] if td is not None else first
         row = {name: float(last[name]) for name in ENV_METRICS}
-        row.update(steps=int(td.shape[0]), success=bool(last["success"]), unstable=bool(last["unstable"]),
-                   actions=td["action"].tolist())
+        row.update(steps=0 if td is None else int(td.shape[0]), success=bool(last["success"]),
+                   unstable=bool(last.get("unstable", torch.tensor(False))),
+                   actions=[] if td is None else td["action"].tolist())
         # the env's metrics at reset (the info-dict reader writes them into the root of the first step):
         # the No-op baseline of this seed
         row.update({f"start_{name}": float(first[name]) for name in ENV_METRICS},
                    start_success=bool(first["success"]))
         # the metrics at the start and after every step: which step helps and which undoes it
-        row["per_step"] = {name: [float(first[name]), *td["next", name].reshape(-1).tolist()]
+        row["per_step"] = {name: [float(first[name]), *([] if td is None else td["next", name].reshape(-1).tolist())]
                            for name in ENV_METRICS}
+        if gains:  # a gated MPC policy (planning.stop_margin): its predicted gain at every decision
+            row.update(predicted_gain=gains, stopped=stopped)
         results.append(row)
-        views = torch.cat([td["rgb"][:1], td["next", "rgb"]], dim=0).numpy()
-        trajectories.append({"views": views, "goal": td["goal_rgb"][0].numpy(), "metrics": row})
+        views = first["rgb"][None] if td is None else torch.cat([td["rgb"][:1], td["next", "rgb"]], dim=0)
+        trajectories.append({"views": views.numpy(), "goal": first["goal_rgb"].numpy(), "metrics": row})
     return results, trajectories
+
+
+def _run_episode(env, policy, max_steps: int):
+    """One episode from a reset, as ``EnvBase.rollout(max_steps, policy, break_when_any_done=True)`` runs it,
+    except that it also ends, before acting, when the policy writes ``stop=True`` (the gate of
+    :class:`~deformnet_rl.planners.DeformNetMPCPolicy`; ``rollout`` cannot skip a step).
+
+    Returns ``(steps, first, gains, stopped)``: the ``(T,)`` stacked steps (``None`` when it stopped before
+    the first), the first step's root (the reset observation), the policy's ``predicted_gain`` at every
+    decision (empty without a gate) and whether the policy stopped it.
+    """
+    td = env.reset()
+    first, steps, gains, stopped = None, [], [], False
+    for _ in range(max_steps):
+        if policy is None:
+            env.rand_action(td)
+        else:
+            td.update(policy(td))
+        if first is None:
+            first = td
+        if "predicted_gain" in td.keys():
+            gains.append(float(td["predicted_gain"].reshape(-1)[0]))
+        if "stop" in td.keys() and bool(td["stop"].all()):
+            stopped = True
+            break
+        td = env.step(td)
+        steps.append(td.copy())
+        if bool(td["next", "done"].any()):
+            break
+        td = env.step_mdp(td)
+    if first is None:  # max_steps == 0
+        first = td
+    return (torch.stack(steps) if steps else None), first, gains, stopped
 
 
 def noop_episodes(episodes: list[dict]) -> list[dict]:

@@ -1,0 +1,59 @@
+"""What the stop gate does on evaluated episodes: replayed from an evaluation that logged the model's gain.
+
+Evaluate with the gain logged and the gate open (``planning.stop_margin=-inf``), then replay a margin here:
+
+    deformnet-rl evaluate checkpoint=<run>/checkpoint.pt planning.stop_margin=-inf evaluation.goal_split=train
+    python scripts/stop_gate.py <run>/evaluate/metrics.json --margin 0
+
+It prints, for the method (default the file's first), the mean final cost over the No-op's without the
+gate and with it, the fraction of the No-op cost removed with its paired 95% bootstrap interval, the mean
+number of steps kept, and how often the sign of the predicted gain matched the true change of the cost
+(the gate's own rung: ~0.5 is a coin). A replay equals the gated run: the policy acts the same until it
+stops. Choose a margin on train goals, then score it on test goals.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from deformnet_rl.scoring import cost_of, cost_reduction, cost_source, gate_replay
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("files", nargs="+", type=Path, help="metrics.json files evaluated with stop_margin=-inf")
+    parser.add_argument("--margin", type=float, default=0.0, help="stop when the predicted gain is <= this")
+    parser.add_argument("--method", default=None, help="the method to replay (default: each file's first)")
+    args = parser.parse_args()
+    for path in args.files:
+        methods = json.loads(path.read_text())["methods"]
+        method = args.method or next(iter(methods))
+        if method not in methods or "No-op" not in methods:
+            raise SystemExit(f"{path}: no {method!r} or 'No-op' method; it has {sorted(methods)}")
+        entry = methods[method]
+        name = (entry.get("reduction") or {}).get("cost_metric")
+        if name is None:
+            raise SystemExit(f"{path}: {method!r} has no 'reduction' entry naming its cost metric")
+        metrics = [cost_source(name)]
+        episodes = entry["episodes"]
+        try:
+            replay = gate_replay(episodes, metrics, args.margin)
+        except ValueError as err:
+            raise SystemExit(f"{path}: {err}") from None
+        noop = {"costs": [cost_of(ep, metrics)[1] for ep in methods["No-op"]["episodes"]]}
+        ungated = gate_replay(episodes, metrics, float("-inf"))
+        noop_mean = float(np.mean(noop["costs"]))
+        print(f"{path} ({method}, cost {name}, {len(episodes)} episodes)")
+        for label, costs, steps in (("ungated", ungated["costs"], ungated["steps"]),
+                                    (f"gate {args.margin:g}", replay["costs"], replay["steps"])):
+            r = cost_reduction(costs, noop["costs"])
+            print(f"  {label:>10}: cost / No-op {np.mean(costs) / noop_mean:.2f}, removed {r['mean']:+.2f} "
+                  f"[{r['low']:+.2f}, {r['high']:+.2f}], steps {np.mean(steps):.1f}")
+        print(f"  predicted gain's sign right on {replay['agreement']:.2f} of {replay['decisions']} steps taken")
+
+
+if __name__ == "__main__":
+    main()
