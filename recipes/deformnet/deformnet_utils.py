@@ -65,12 +65,12 @@ ENV_METRICS = ("chamfer_distance", "earth_movers_distance", "soft_iou", "d2cd")
 ENV_BACKENDS = ("genesis", "maniskill2")
 # Recipe task name -> the ManiSkill2 task it wraps (deformnet_envs.backends.maniskill2.TASKS).
 MANISKILL2_TASKS = {"pinch": "Pinch", "write": "Write"}
-# Entries never stored: the goal's views only serve its fused cloud, and the MPC policy's latent and
-# embeddings are recomputed from the stored clouds (refresh_embeddings). Depth is kept (it marks the object
-# pixels the NeRF is supervised on) and so are the particles (privileged: the true costs of relabeled goals
-# and the diagnostics, never an input of a model).
+# Entries never stored: the goal's views only serve its fused cloud, the MPC policy's latent and
+# embeddings are recomputed from the stored clouds (refresh_embeddings), and the stop gate's outputs serve the
+# evaluation only. Depth is kept (it marks the object pixels the NeRF is supervised on) and so are the
+# particles (privileged: the true costs of relabeled goals and the diagnostics, never an input of a model).
 _UNSTORED = ("goal_depth", "goal_rgb", "goal_particles", "state", "belief",
-             "previous_action", "embedding", "goal_embedding")
+             "previous_action", "embedding", "goal_embedding", "predicted_gain", "stop")
 UNSTORED_KEYS = (*_UNSTORED, *[("next", k) for k in _UNSTORED])
 
 
