@@ -176,9 +176,13 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     assert (tmp_path / "evaluate" / "metrics.md").exists()
     # a second evaluation goes to its own folder: nothing already written is lost
     first = (tmp_path / "evaluate" / "metrics.json").read_text()
-    evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episodes=1", "planning.seed=5"])
+    evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episodes=1", "planning.seed=5",
+                                                          "planning.stop_margin=-inf"])
     assert (tmp_path / "evaluate" / "metrics.json").read_text() == first
     assert "planning.seed=5" in (tmp_path / "evaluate_2" / "overrides.yaml").read_text()
+    # the gate open (-inf): the model's gain logged at every step, none stopped
+    (logged,) = json.loads((tmp_path / "evaluate_2" / "metrics.json").read_text())["methods"]["DeformNet"]["episodes"]
+    assert len(logged["predicted_gain"]) == logged["steps"] >= 1 and logged["stopped"] is False
     assert (tmp_path / "evaluate_2" / "metrics.md").exists()
     with pytest.raises(ValueError, match="unknown config key 'evaluation.episods'"):
         evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episods=1"])

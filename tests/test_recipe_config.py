@@ -147,3 +147,13 @@ def test_planning_seed_defaults_to_the_runs_seed_and_seeds_the_planner_alone():
         planner_seed(_compose(["planning.seed=abc"]))
     with pytest.raises(ValueError, match="planning.seed: expected an integer or null"):
         validate_config(_compose(["planning.seed=abc"]))
+
+
+def test_the_stop_gate_is_on_by_default_and_off_for_checkpoints_written_before_it_and_for_nerf_dy():
+    assert _compose([]).planning.stop_margin == 0.0
+    cfg = OmegaConf.to_container(_compose(["task=synthetic_poke"]), resolve=True)
+    assert checkpoint_config({"config": cfg}).planning.stop_margin == 0.0  # saved with the gate: kept
+    cfg["planning"].pop("stop_margin")  # a checkpoint from before the gate is evaluated as it was
+    assert checkpoint_config({"config": cfg}).planning.stop_margin is None
+    with initialize_config_module(config_module="deformnet_recipes.nerf_dy", version_base="1.3"):
+        assert compose(config_name="nerf_dy").planning.stop_margin is None

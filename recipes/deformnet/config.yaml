@@ -129,8 +129,9 @@ planning:
   objective: embedding_distance
   imagine_mode: sample       # sample: prior samples as in training | mode: most likely prior state
   # the stop gate (DeformNetMPCPolicy): an evaluation episode ends before a step whose action the model predicts
-  # brings the state no closer to the goal than this (objective's unit). null: off; -inf: gain logged, never stops
-  stop_margin: null
+  # brings the state no closer to the goal than this (objective's unit). null: off; -inf: gain logged, never stops.
+  # 0 (stop when no gain is expected) was chosen on the train goals: lower or equal cost on 7 of 8 models (README)
+  stop_margin: 0.0
 
 evaluation:
   episodes: 2                # closed-loop episodes on the test goals (paper: 100 trajectories)

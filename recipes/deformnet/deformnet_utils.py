@@ -97,7 +97,8 @@ def known_config_keys() -> set[str]:
 
 
 def checkpoint_config(state: dict) -> DictConfig:
-    """The config a checkpoint was trained with; keys added to ``config.yaml`` since take their defaults."""
+    """The config a checkpoint was trained with; keys added to ``config.yaml`` since take their defaults, except
+    ``planning.stop_margin``: a checkpoint from before the stop gate is evaluated without it, as it was."""
     reference = OmegaConf.load(CONFIG_DIR / "config.yaml")
     for key in ("defaults", "hydra"):
         reference.pop(key, None)
@@ -108,6 +109,9 @@ def checkpoint_config(state: dict) -> DictConfig:
         saved.dynamics.pop("refresh_every")
         if OmegaConf.select(saved, "train_block") is None:
             saved.train_block = refresh_every
+    if OmegaConf.select(saved, "planning") is not None and "stop_margin" not in saved.planning:
+        # written before the stop gate: evaluate it as it was evaluated (every step acted), not with the new default
+        saved.planning.stop_margin = None
     return OmegaConf.merge(reference, saved)
 
 
@@ -462,8 +466,9 @@ def make_policy(cfg: DictConfig, encoder, world_model, env):
     stop_margin = cfg.planning.stop_margin
     if isinstance(world_model, LatentDynamicsEnsemble):
         if stop_margin is not None:
-            raise ValueError("planning.stop_margin: the stop gate is DeformNet's (RSSM) only; set it to null for "
-                             f"dynamics.model={cfg.dynamics.model}")
+            raise ValueError(f"planning.stop_margin={stop_margin}: the stop gate reads the RSSM's posterior and has no "
+                             f"version for dynamics.model={cfg.dynamics.model}; add planning.stop_margin=null (as "
+                             "method=nerf_dy does)")
         return LatentMPCPolicy(encoder_module, planner)
     return DeformNetMPCPolicy(encoder_module, world_model, planner,
                               stop_margin=None if stop_margin is None else float(stop_margin))

@@ -31,7 +31,9 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
         ``(episodes, trajectories)``: per episode the env's metrics after its last step (plus ``steps``,
         ``success``, ``unstable``, ``actions``), at its start state (``start_<metric>``,
         ``start_success``) and after every step (``per_step``: metric -> its start value, then one value
-        per step), and per episode the ``(T+1, V, H, W, 3)`` views and the goal's views.
+        per step), and per episode the ``(T+1, V, H, W, 3)`` views and the goal's views. A policy with the
+        stop gate (``planning.stop_margin``) ends an episode before a step it writes ``stop=True`` for; its
+        rows also hold ``predicted_gain`` (one per decision, the stopping one included) and ``stopped``.
     """
     stateful = policy is not None and hasattr(policy, "make_tensordict_primer")
     run_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if stateful else env

@@ -11,6 +11,8 @@ dynamics:
   model: ensemble
   ensemble:
     members: 1             # NeRF-dy's single MLP; members=5 is the ensemble measured in the README
+planning:
+  stop_margin: null        # the stop gate reads the RSSM's posterior (DeformNet's); NeRF-dy plans every step, as published
 
 hydra:
   searchpath:
