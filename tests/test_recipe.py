@@ -137,6 +137,9 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
         assert len(trace) == episode["steps"] + 1
         assert trace[0] == episode["start_chamfer_distance"] and trace[-1] == episode["chamfer_distance"]
         assert noop[i]["per_step"]["chamfer_distance"] == [episode["start_chamfer_distance"]]
+        # the stop gate is on by default: a gain per decision, the last one the stop if it stopped
+        assert len(episode["predicted_gain"]) == episode["steps"] + episode["stopped"]
+        assert episode["stopped"] == (episode["predicted_gain"][-1] <= 0.0)
         assert abs(payload["methods"]["Random"]["episodes"][i]["start_soft_iou"] - episode["start_soft_iou"]) < 1e-6
     for method in ("DeformNet", "Random", "Oracle (iCEM on the true simulator)"):
         reduction = payload["methods"][method]["reduction"]

@@ -215,3 +215,22 @@ def test_cost_by_step_holds_an_ended_episode_at_its_last_value_and_names_a_missi
                                                                           {"per_step": {"soft_iou": [0.4]}}]}},
                        ["soft_iou"], 2)
     assert table.splitlines()[-1] == "| MPC | 0.29 | 0.43 |"  # 0.2 / 0.7 and 0.3 / 0.7
+
+
+def test_gate_replay_stops_at_the_first_decision_without_gain_and_scores_siou_as_a_cost():
+    from deformnet_rl.scoring import gate_replay
+
+    rows = [
+        # SIoU rises, then falls: the gate at 0 stops before the third step (gain -0.2), cost 1 - 0.6
+        {"per_step": {"soft_iou": [0.2, 0.5, 0.6, 0.4]}, "predicted_gain": [0.3, 0.1, -0.2]},
+        # stopped before acting: the start state's cost
+        {"per_step": {"soft_iou": [0.3]}, "predicted_gain": [-1.0], "stopped": True},
+    ]
+    out = gate_replay(rows, ["soft_iou"], 0.0)
+    assert out["costs"] == pytest.approx([0.4, 0.7]) and out["steps"] == [2, 0]
+    # the signs of the 3 steps taken: right, right, right (a predicted loss that was a true loss)
+    assert out["decisions"] == 3 and out["agreement"] == 1.0
+    # the gate open: every step is kept
+    assert gate_replay(rows, ["soft_iou"], float("-inf"))["costs"] == pytest.approx([0.6, 0.7])
+    with pytest.raises(ValueError, match=r"episodes\[0\]: needs 'predicted_gain'.*stop_margin=-inf"):
+        gate_replay([{"per_step": {"soft_iou": [0.2, 0.5]}}], ["soft_iou"], 0.0)
