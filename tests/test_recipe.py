@@ -373,6 +373,16 @@ def test_evaluation_ends_an_episode_where_the_policy_stops_and_keeps_the_random_
     for name in ENV_METRICS:  # the episode ends at the state its second step reached
         assert len(row["per_step"][name]) == 3 and row["per_step"][name][-1] == row[name]
 
+    # a stop at the first decision: nothing acted, the episode is its start state
+    class StopAtOnce(StopAtSecondStep):
+        def forward(self, td):
+            return super().forward(td).set("stop", torch.tensor([True]))
+
+    (still,), (trajectory,) = evaluate_policy(env, StopAtOnce(), 1, 5, seed=3)
+    assert still["steps"] == 0 and still["actions"] == [] and still["stopped"] and not still["unstable"]
+    assert all(still[name] == still[f"start_{name}"] == still["per_step"][name][0] for name in ENV_METRICS)
+    assert trajectory["views"].shape[0] == 1
+
     # no policy: the same random actions and metrics as TorchRL's rollout
     (random_row,), _ = evaluate_policy(env, None, 1, 3, seed=3)
     env.set_seed(3)

@@ -45,7 +45,7 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
         last = td[-1]["next"] if td is not None else first
         row = {name: float(last[name]) for name in ENV_METRICS}
         row.update(steps=0 if td is None else int(td.shape[0]), success=bool(last["success"]),
-                   unstable=bool(last.get("unstable", torch.tensor(False))),
+                   unstable=False if td is None else bool(last["unstable"]),  # nothing ran: nothing blew up
                    actions=[] if td is None else td["action"].tolist())
         # the env's metrics at reset (the info-dict reader writes them into the root of the first step):
         # the No-op baseline of this seed
