@@ -227,6 +227,15 @@ def test_recipe_resumes_after_sigkill_without_losing_or_repeating_work(tmp_path)
     assert (tmp_path / "metrics.json").exists()
 
 
+def test_resume_restores_buffer_metadata_cut_short_by_a_kill(tmp_path, capsys):
+    deformnet.main(_cfg(tmp_path, ["collect.rounds=0", "evaluation.episodes=1"]))
+    meta = tmp_path / "buffer" / "storage" / "meta.json"
+    meta.write_text("")  # what a SIGKILL during the buffer's dumps leaves
+    deformnet.main(_cfg(tmp_path, ["collect.rounds=0", "evaluation.episodes=1", "resume=true"]))
+    assert "restored it from the checkpoint" in capsys.readouterr().out
+    assert meta.read_text() and load_checkpoint(tmp_path / "checkpoint.pt")["buffer_len"] == 9
+
+
 def test_resume_from_a_corrupt_checkpoint_names_it_and_keeps_the_previous(tmp_path):
     cfg = _cfg(tmp_path, ["collect.rounds=0", "evaluation.episodes=1"])
     deformnet.main(cfg)

@@ -72,7 +72,7 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
        model predicts the chosen action brings the state, under the latent env's objective, and ``stop``
        ``(*batch, 1)`` bool, ``predicted_gain <= stop_margin``: the model expects no improvement from
        acting, so an episode runner may end the episode here (the primitives have no "do nothing" action;
-       :func:`~deformnet_recipes.deformnet.evaluation.evaluate_policy` honours it, a collector ignores it).
+       the recipe's evaluation honours it, a collector ignores it).
 
     The gain compares like with like. For ``objective="embedding_distance"`` it is
     ``|e^(h_t) - g| - |mean_p e^(h'_p) - g|``: the embedding head on the current posterior ``h_t`` against

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
+import pickle
 import resource
 import time
 from pathlib import Path
@@ -192,6 +193,33 @@ def _worker_errors() -> tuple[type[BaseException], ...]:
     return (RuntimeError, RayError)
 
 
+def buffer_metadata(buffer_dir: Path) -> dict[str, bytes]:
+    """Every file of the dumped replay buffer but its frames (``*.memmap``): a few KB of JSON and a pickle
+    that the checkpoint keeps a copy of, since a kill during ``dumps`` leaves them cut short."""
+    return {str(p.relative_to(buffer_dir)): p.read_bytes() for p in sorted(buffer_dir.rglob("*"))
+            if p.is_file() and p.suffix != ".memmap"}
+
+
+def load_buffer(buffer, buffer_dir: Path, state: dict) -> None:
+    """``buffer.loads(buffer_dir)``; if its metadata is unreadable (the run was killed while ``dumps`` rewrote
+    it), the checkpoint's copy from the last good dump is written back first. The frames are memmapped in
+    place and the caller truncates the buffer to the checkpoint's length, so nothing stored is lost."""
+    try:
+        buffer.loads(buffer_dir)
+        return
+    except (ValueError, EOFError, OSError, pickle.UnpicklingError) as err:  # JSONDecodeError is a ValueError
+        saved = state.get("buffer_meta")
+        if not saved:
+            raise SystemExit(f"resume=true: the replay buffer in {buffer_dir} is unreadable ({type(err).__name__}: "
+                             f"{err}) and the checkpoint holds no copy of its metadata (written before it kept one)"
+                             ) from err
+        print(f"resume: the replay buffer's metadata in {buffer_dir} was cut short by the kill "
+              f"({type(err).__name__}); restored it from the checkpoint")
+    for name, content in saved.items():
+        (buffer_dir / name).write_bytes(content)
+    buffer.loads(buffer_dir)
+
+
 def _store_batches(collector, episodes, done_before, desc, buffer, embedding_dim, progress, checkpoint, augment,
                    unstored):
     with tqdm(total=episodes, initial=done_before, desc=desc, unit="traj") as bar:
@@ -281,7 +309,8 @@ def main(cfg: DictConfig) -> dict:
         # metadata. The checkpoint records the length so that frames written after it are dropped on resume.
         sequences.dumps(buffer_dir)
         save_checkpoint(
-            {"progress": dict(progress), "encoder": encoder.state_dict(), "renderer": renderer.state_dict(),
+            {"progress": dict(progress), "buffer_meta": buffer_metadata(buffer_dir),
+             "encoder": encoder.state_dict(), "renderer": renderer.state_dict(),
              "world_model": world_model.state_dict(), "rep_optim": rep_optim.state_dict(),
              "dyn_optim": dyn_optim.state_dict(), "rng": rng_state(), "buffer_len": len(sequences),
              "config": OmegaConf.to_container(cfg, resolve=True), "timings": timings,
@@ -302,7 +331,7 @@ def main(cfg: DictConfig) -> dict:
         rep_optim.load_state_dict(state["rep_optim"])
         dyn_optim.load_state_dict(state["dyn_optim"])
         if main_rank:
-            sequences.loads(buffer_dir)
+            load_buffer(sequences, buffer_dir, state)
         if main_rank and len(sequences) != state["buffer_len"]:
             # killed between the buffer's metadata and the checkpoint: forget the frames after it
             sequences.storage._len = state["buffer_len"]
