@@ -394,18 +394,22 @@ def cost_by_step(episodes: Sequence[Mapping], metrics: Sequence[str], steps: int
     if steps < 0:
         raise ValueError(f"steps: expected >= 0, got {steps}")
     name = cost_metric_name(metrics)
-    source = cost_source(name)
     out = np.empty((len(episodes), steps + 1), dtype=np.float64)
     for i, ep in enumerate(episodes):
-        trace = (ep.get("per_step") or {}).get(source)
-        if not trace:
-            raise ValueError(f"episodes[{i}]: no 'per_step' trace of {source!r} (the cost {name!r})")
-        values = np.asarray(trace[: steps + 1], dtype=np.float64)
+        values = _cost_trace(ep, name, f"episodes[{i}]")[: steps + 1]
         out[i, : values.size] = values
         out[i, values.size:] = values[-1]
-    if source != name:
-        out = 1.0 - out
     return out.mean(axis=0)
+
+
+def _cost_trace(episode_row: Mapping, cost_name: str, where: str) -> np.ndarray:
+    """The row's ``per_step`` trace of the cost ``cost_name`` (``1 - soft_iou`` turned into a cost)."""
+    source = cost_source(cost_name)
+    trace = (episode_row.get("per_step") or {}).get(source)
+    if not trace:
+        raise ValueError(f"{where}: no 'per_step' trace of {source!r} (the cost {cost_name!r})")
+    values = np.asarray(trace, dtype=np.float64)
+    return 1.0 - values if source != cost_name else values
 
 
 def gate_replay(episodes: Sequence[Mapping], metrics: Sequence[str], margin: float) -> dict:
@@ -432,22 +436,19 @@ def gate_replay(episodes: Sequence[Mapping], metrics: Sequence[str], margin: flo
         ([1.0], [1], 1.0)
     """
     name = cost_metric_name(metrics)
-    source = cost_source(name)
     costs, kept, agree, decisions = [], [], 0, 0
     for i, ep in enumerate(episodes):
         gains = ep.get("predicted_gain")
-        trace = (ep.get("per_step") or {}).get(source)
-        if gains is None or not trace:
-            raise ValueError(f"episodes[{i}]: needs 'predicted_gain' and a 'per_step' trace of {source!r}; evaluate "
-                             "with planning.stop_margin=-inf to log the gain")
-        cost = [1.0 - v for v in trace] if source != name else list(trace)
-        stop = next((k for k, g in enumerate(gains) if g <= margin), len(cost) - 1)
-        stop = min(stop, len(cost) - 1)
+        if gains is None:
+            raise ValueError(f"episodes[{i}]: needs 'predicted_gain' and a 'per_step' trace of "
+                             f"{cost_source(name)!r}; evaluate with planning.stop_margin=-inf to log the gain")
+        cost = _cost_trace(ep, name, f"episodes[{i}]")
+        stop = min(next((k for k, g in enumerate(gains) if g <= margin), len(cost) - 1), len(cost) - 1)
         costs.append(float(cost[stop]))
         kept.append(stop)
         for k in range(min(len(gains), len(cost) - 1)):
             decisions += 1
-            agree += (gains[k] > 0) == (cost[k + 1] < cost[k])
+            agree += (gains[k] > 0) == bool(cost[k + 1] < cost[k])
     return {"costs": costs, "steps": kept, "agreement": agree / decisions if decisions else float("nan"),
             "decisions": decisions}
 
