@@ -399,3 +399,19 @@ def test_evaluation_ends_an_episode_where_the_policy_stops_and_keeps_the_random_
     td = env.rollout(3, None, break_when_any_done=True, auto_reset=True)
     assert random_row["actions"] == td["action"].tolist() and "stopped" not in random_row
     assert random_row["chamfer_distance"] == float(td[-1]["next", "chamfer_distance"])
+
+
+def test_the_stop_gate_with_the_ensemble_model_is_a_clear_error(tmp_path):
+    from deformnet_recipes.deformnet.deformnet_utils import (
+        make_env,
+        make_policy,
+        make_representation,
+        make_world_model,
+    )
+
+    cfg = _cfg(tmp_path, ["dynamics.model=ensemble", "planning.stop_margin=0.0"])
+    env = make_env(cfg)
+    encoder, _ = make_representation(cfg, env)
+    with pytest.raises(ValueError, match=r"planning.stop_margin=0.0: the stop gate reads the RSSM's posterior.*"
+                                         r"add planning.stop_margin=null"):
+        make_policy(cfg, encoder, make_world_model(cfg, encoder, env), env)
