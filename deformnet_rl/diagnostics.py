@@ -173,7 +173,9 @@ def dynamics_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.T
 
     Returns:
         ``rssm_error_k{k}`` and ``copy_error_k{k}`` (mean squared error per embedding entry), and
-        ``rssm_over_copy`` (their ratio averaged over k; below 1 means the model predicts change).
+        ``rssm_over_copy`` (their ratio averaged over k; below 1 means the model predicts change); for an RSSM
+        also ``rssm_error_k0``, the embedding head's decoding of the initial posterior against ``e_0`` (the
+        latent a planner starts an episode from; see ``DeformNetDynamicsLoss(decode_initial=...)``).
     """
     B, T1, _ = embeddings.shape
     _need(B, "dynamics_diagnostics", 1)
@@ -183,8 +185,12 @@ def dynamics_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.T
     was = world_model.training
     world_model.eval()
     predicted = world_model.open_loop(embeddings[:, 0], actions.float())
-    world_model.train(was)
     out, ratios = {}, []
+    if hasattr(world_model, "initial_posterior"):
+        _, state, belief = world_model.initial_posterior(embeddings[:, 0])
+        decoded = world_model.embedding_predictor(belief, state)
+        out["rssm_error_k0"] = float((decoded - embeddings[:, 0]).pow(2).mean())
+    world_model.train(was)
     for k in range(1, T1):
         model = float((predicted[:, k - 1] - embeddings[:, k]).pow(2).mean())
         copy = float((embeddings[:, 0] - embeddings[:, k]).pow(2).mean())

@@ -259,6 +259,34 @@ def test_action_encoding_widens_the_recurrent_input_and_keeps_the_interface():
         _wm(imagine_mode="mean")
 
 
+def test_decode_initial_reconstructs_e_t_from_each_initial_posterior_and_trains_it():
+    torch.manual_seed(0)
+    wm = _wm()
+    data = TensorDict({"embedding": torch.randn(2, 4, 6), "action": torch.rand(2, 4, 2),
+                       "goal_embedding": torch.randn(2, 4, 6),
+                       "is_init": torch.tensor([[True, False, True, False], [False, False, False, False]])[..., None],
+                       "next": {"embedding": torch.randn(2, 4, 6), "reward": -torch.rand(2, 4, 1)}}, [2, 4])
+    torch.manual_seed(1)
+    plain = DeformNetDynamicsLoss(wm)(data)
+    assert "loss_initial" not in plain.keys()
+    torch.manual_seed(1)  # the posterior samples its states: the same seed, the same latents
+    losses = DeformNetDynamicsLoss(wm, decode_initial=True, lambda_embedding=2.0)(data)
+    # by hand: slice starts (t = 0 of both rows) and the restart at t = 2 of row 0, summed over time
+    with torch.no_grad():
+        torch.manual_seed(1)
+        out = wm.observe(data)
+        error = (wm.embedding_predictor(out["belief"], out["state"]) - data["embedding"]).pow(2).sum(-1)
+        expected = 2.0 * (error[0, 0] + error[0, 2] + error[1, 0]) / 2
+    torch.testing.assert_close(losses["loss_initial"].detach(), expected)
+    torch.testing.assert_close(losses["initial_embedding_mse"], (error[0, 0] + error[0, 2] + error[1, 0]) / 3)
+    for key in ("loss_embedding", "loss_reward", "loss_kl"):  # the other terms are unchanged
+        torch.testing.assert_close(losses[key], plain[key] * (2.0 if key == "loss_embedding" else 1.0))
+    losses["loss_initial"].backward()  # reaches the initial-posterior network
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in wm.parameters())
+    with pytest.raises(TypeError, match="decode_initial: expected a bool"):
+        DeformNetDynamicsLoss(wm, decode_initial=1)
+
+
 def test_diagnostics_measure_each_rung_against_its_baseline():
     rgb, depth, K, T = _views(B=2)
     encoder = PointNetEncoder(point_dims=(16, 32), head_dims=(16,))

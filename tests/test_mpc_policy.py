@@ -248,3 +248,23 @@ def test_stop_gate_is_off_by_default_and_checks_its_arguments():
         _gated("sum", float("nan"))
     with pytest.raises(ValueError, match="gain_particles: expected an int >= 1, got 0"):
         _gated("sum", 0.0, gain_particles=0)
+    with pytest.raises(ValueError, match="gain_start: expected 'encoder' or 'decoded', got 'head'"):
+        _gated("sum", 0.0, gain_start="head")
+
+
+def test_stop_gate_with_gain_start_decoded_reads_the_head_at_an_episode_start():
+    torch.manual_seed(0)
+    obs = TensorDict({"point_cloud": torch.rand(N, 6), "goal_point_cloud": torch.rand(N, 6)}, [])
+    model, policy = _gated("embedding_distance", float("-inf"), gain_start="decoded")
+    torch.manual_seed(1)
+    out = policy(obs.clone())
+    with torch.no_grad():
+        state, belief, goal, action = out["state"], out["belief"], out["goal_embedding"], out["action"]
+        logits, next_belief = model.prior._belief_and_logits(state, belief, action)
+        after = model.embedding_predictor(next_belief, model.prior_mode(logits))
+        now = model.embedding_predictor(belief, state)  # the initial posterior's decoding, not the encoder's e_t
+        expected = (now - goal).norm(dim=-1, keepdim=True) - (after - goal).norm(dim=-1, keepdim=True)
+        encoder_reference = (out["embedding"] - goal).norm(dim=-1, keepdim=True) - (after - goal).norm(dim=-1,
+                                                                                                       keepdim=True)
+    torch.testing.assert_close(out["predicted_gain"], expected)
+    assert not torch.allclose(expected, encoder_reference)  # the test tells the two references apart

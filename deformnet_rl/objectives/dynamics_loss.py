@@ -58,6 +58,12 @@ class DeformNetDynamicsLoss(LossModule):
             ignores the action costs little; this term is the one-step case of
             PlaNet's latent overshooting, on the quantities a planner ranks actions
             by. Reported as ``loss_prior``. Defaults to 0.0 (eq. (4) as written).
+        decode_initial (bool, optional): also reconstruct ``e_t`` from the *initial* posterior of every
+            slice start and episode start (``is_init``), as DreamerV2 decodes every posterior state. Eq. (4)
+            as written decodes only posteriors reached by a step, so the embedding head never sees the
+            latent a planner starts from at an episode start: its decoding there was off by 3.1 embedding
+            units against 0.46 elsewhere (Pile, held-out frames; README). Reported as
+            ``loss_initial`` (weighted by ``lambda_embedding``). Defaults to ``False`` (eq. (4)).
         slice_len (int, optional): length of the slices when the input is the
             flat ``(batch * time,)`` sample of a ``SliceSampler``; the loss then
             reshapes it to ``(batch, time)``. Defaults to ``None`` (input must
@@ -124,6 +130,7 @@ class DeformNetDynamicsLoss(LossModule):
         lambda_reward: float = 1.0,
         lambda_kl: float = 1.0,
         lambda_prior: float = 0.0,
+        decode_initial: bool = False,
         slice_len: int | None = None,
     ):
         super().__init__()
@@ -144,6 +151,9 @@ class DeformNetDynamicsLoss(LossModule):
         if lambda_prior < 0:
             raise ValueError(f"lambda_prior: expected a value >= 0, got {lambda_prior}")
         self.lambda_prior = lambda_prior
+        if not isinstance(decode_initial, bool):
+            raise TypeError(f"decode_initial: expected a bool, got {type(decode_initial).__name__}")
+        self.decode_initial = decode_initial
         self.slice_len = slice_len
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -236,6 +246,17 @@ class DeformNetDynamicsLoss(LossModule):
             prior_terms = prior_embedding_error + 0.5 * prior_reward_error.pow(2).squeeze(-1)
             extra["loss_prior"] = self.lambda_prior * sum_time_mean_batch(prior_terms)
             extra["prior_reward_mae"] = prior_reward_error.detach().abs().mean()
+        if self.decode_initial:
+            # the latents observe() started from e_t alone: every slice's first step and each restart.
+            initial = torch.zeros(*shape, dtype=torch.bool, device=goal.device)
+            initial[..., 0] = True
+            is_init = data.get("is_init", None)
+            if is_init is not None:
+                initial = initial | is_init.reshape(*shape).to(torch.bool)
+            decoded = model.embedding_predictor(out.get("belief"), out.get("state"))
+            initial_error = (decoded - data.get("embedding")).pow(2).sum(-1) * initial
+            extra["loss_initial"] = self.lambda_embedding * sum_time_mean_batch(initial_error)
+            extra["initial_embedding_mse"] = (initial_error.detach().sum() / initial.sum())
 
         return TensorDict(
             {

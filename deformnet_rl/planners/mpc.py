@@ -78,9 +78,11 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
     ``|e^(h_t) - g| - |mean_p e^(h'_p) - g|``: the embedding head on the current posterior ``h_t`` against
     the same head on ``gain_particles`` one-step prior samples ``h'_p`` after the chosen action (their
     predicted embeddings averaged first, so the spread of the samples does not read as distance). At an
-    episode start (``is_init``) the encoder's embedding ``e_t`` stands in for ``e^(h_t)``: the loss decodes
-    only posteriors reached by a step, and the initial posterior's decoded embedding is off by several times
-    the head's error elsewhere (Pile cpu_long model, held-out frames: 3.1 against 0.46). Elsewhere the head's
+    episode start (``is_init``) the encoder's embedding ``e_t`` stands in for ``e^(h_t)`` by default
+    (``gain_start="encoder"``): eq. (4) decodes only posteriors reached by a step, and the initial posterior's
+    decoded embedding is off by several times the head's error elsewhere (Pile cpu_long model, held-out frames:
+    3.1 against 0.46). For a model trained with ``DeformNetDynamicsLoss(decode_initial=True)`` the head's
+    decoding of the initial posterior is trained too, and ``gain_start="decoded"`` uses it. Elsewhere the head's
     own output is the fair reference: on Poke's test goals the gate with ``e_t`` throughout got the sign of
     the true change right on 30% of the steps, with ``e^(h_t)`` on 74% (README). For ``"sum"`` and
     ``"terminal"`` it is the reward head's mean prediction after the action minus its prediction at the
@@ -110,6 +112,9 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
             the objective: embedding distance or reward). ``None`` (default): no gain, no ``stop``;
             ``-inf``: the gain is written and ``stop`` is never set (to study the gate offline).
         gain_particles (int, optional): prior samples averaged in the gain. Defaults to ``16``.
+        gain_start (str, optional): the gain's reference at an episode start for the embedding distance:
+            ``"encoder"`` (default; ``e_t``) or ``"decoded"`` (the head on the initial posterior; for models
+            trained with ``decode_initial=True``).
 
     Examples:
         >>> import torch
@@ -142,6 +147,7 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
         action_key: NestedKey = "action",
         stop_margin: float | None = None,
         gain_particles: int = 16,
+        gain_start: str = "encoder",
     ):
         super().__init__()
         if not isinstance(encoder, TensorDictModuleBase):
@@ -162,6 +168,9 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
                                  f"objective), got {type(planner.env).__name__}")
         if not isinstance(gain_particles, int) or gain_particles < 1:
             raise ValueError(f"gain_particles: expected an int >= 1, got {gain_particles!r}")
+        if gain_start not in ("encoder", "decoded"):
+            raise ValueError(f"gain_start: expected 'encoder' or 'decoded', got {gain_start!r}")
+        self.gain_start = gain_start
         self.stop_margin = None if stop_margin is None else float(stop_margin)
         self.gain_particles = gain_particles
         self.encoder = encoder
@@ -266,7 +275,9 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
 
         next_state, next_belief = wm.transition(repeat(state), repeat(belief), repeat(action))
         if self.planner.env.objective == "embedding_distance":
-            decoded = torch.where(is_init, embedding, wm.embedding_predictor(belief, state))
+            decoded = wm.embedding_predictor(belief, state)
+            if self.gain_start == "encoder":
+                decoded = torch.where(is_init, embedding, decoded)
             now = (decoded - goal).norm(dim=-1, keepdim=True)
             after = (wm.embedding_predictor(next_belief, next_state).mean(0) - goal).norm(dim=-1, keepdim=True)
             return now - after

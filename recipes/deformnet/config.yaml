@@ -109,6 +109,8 @@ dynamics:
   lambda_prior: 0.0          # weight of one-step prior predictions of embedding and reward (0: eq. 4 only)
   lambda_embedding: 1.0      # weight of eq. (4)'s embedding term (a unit-variance Gaussian's NLL x 2)
   lambda_kl: 1.0             # weight of eq. (4)'s balanced KL term
+  decode_initial: false      # also decode e_t from the initial posterior (slice and episode starts), as DreamerV2;
+                             # the stop gate then compares the head's decodings at an episode start too
   log_every: 50
 
 planning:

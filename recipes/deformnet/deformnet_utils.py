@@ -98,7 +98,8 @@ def known_config_keys() -> set[str]:
 
 def checkpoint_config(state: dict) -> DictConfig:
     """The config a checkpoint was trained with; keys added to ``config.yaml`` since take their defaults, except
-    ``planning.stop_margin``: a checkpoint from before the stop gate is evaluated without it, as it was."""
+    ``planning.stop_margin``: a checkpoint from before the stop gate is evaluated without it, as it was, and
+    ``dynamics.decode_initial``: one from before the option was trained without it."""
     reference = OmegaConf.load(CONFIG_DIR / "config.yaml")
     for key in ("defaults", "hydra"):
         reference.pop(key, None)
@@ -112,6 +113,8 @@ def checkpoint_config(state: dict) -> DictConfig:
     if OmegaConf.select(saved, "planning") is not None and "stop_margin" not in saved.planning:
         # written before the stop gate: evaluate it as it was evaluated (every step acted), not with the new default
         saved.planning.stop_margin = None
+    if OmegaConf.select(saved, "dynamics") is not None and "decode_initial" not in saved.dynamics:
+        saved.dynamics.decode_initial = False  # trained before the option: eq. (4) as written
     return OmegaConf.merge(reference, saved)
 
 
@@ -162,6 +165,10 @@ def validate_config(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
             raise ValueError(f"{key}: expected a number >= 0, got {value!r}")
+    for key in ("dynamics.decode_initial", "dynamics.reward_compare"):
+        value = OmegaConf.select(cfg, key)
+        if not isinstance(value, bool):
+            raise ValueError(f"{key}: expected true or false, got {value!r}")
     for key in ("collect.ray.num_cpus", "collect.ray.memory_gb"):
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
@@ -374,7 +381,8 @@ def make_losses(cfg: DictConfig, encoder, renderer, world_model) -> tuple[NeRFLo
     dynamics_loss = DeformNetDynamicsLoss(world_model, kl_alpha=cfg.dynamics.kl_alpha,
                                           free_nats=cfg.dynamics.free_nats, lambda_prior=cfg.dynamics.lambda_prior,
                                           lambda_embedding=cfg.dynamics.lambda_embedding,
-                                          lambda_kl=cfg.dynamics.lambda_kl)
+                                          lambda_kl=cfg.dynamics.lambda_kl,
+                                          decode_initial=cfg.dynamics.decode_initial)
     return nerf_loss, dynamics_loss
 
 
@@ -471,7 +479,8 @@ def make_policy(cfg: DictConfig, encoder, world_model, env):
                              "method=nerf_dy does)")
         return LatentMPCPolicy(encoder_module, planner)
     return DeformNetMPCPolicy(encoder_module, world_model, planner,
-                              stop_margin=None if stop_margin is None else float(stop_margin))
+                              stop_margin=None if stop_margin is None else float(stop_margin),
+                              gain_start="decoded" if cfg.dynamics.decode_initial else "encoder")
 
 
 class _ActionSpecOnly:

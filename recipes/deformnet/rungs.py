@@ -148,7 +148,7 @@ def save_rungs_figure(history: list[dict], path: Path, *, logger=None, step: int
     for r, h in enumerate(history):
         ax.plot(ks, [h.get(f"rssm/rssm_error_k{k}", np.nan) for k in ks], "o-", label=f"RSSM round {r}")
     ax.plot(ks, [last.get(f"rssm/copy_error_k{k}", np.nan) for k in ks], "k--", label="copy last")
-    ax.set_xlabel("k (open-loop steps)")
+    ax.set_xlabel("k (open-loop steps; 0: the first posterior decoded)")
     ax.set_title("3 RSSM: k-step embedding MSE", fontsize=9)
     ax.legend(fontsize=7)
     _rank_panel(axes[3], rounds, {"train goals": get("reward/spearman_train"), "test goals": get("reward/spearman_test")},
