@@ -258,6 +258,17 @@ def test_surface_task_primitive_deforms_and_reaches_a_goal(task, request):
     assert info["chamfer_distance"] < 1e-4 and info["success"], (task, name, info)
 
 
+def test_write_success_is_relative_to_the_start_so_the_untouched_slab_never_succeeds(write):
+    for name in write.task.split("test"):
+        _, info = write.reset(options={"goal": name})
+        assert info["soft_iou"] == pytest.approx(info["soft_iou_start"])
+        # the cost ranks the goal itself above doing nothing (at 20^3 cells it did not, for V) ...
+        assert info["soft_iou_goal_self"] > info["soft_iou_start"], (name, info)
+        # ... and the untouched slab overlaps the goal by most of the goal's own score (why success is relative)
+        assert info["soft_iou_start"] >= 0.5 * info["soft_iou_goal_self"]
+        assert not info["success"], (name, info)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("task", ["pinch", "poke", "write"])
 def test_every_goal_script_reaches_its_goal(task, request):
@@ -267,3 +278,5 @@ def test_every_goal_script_reaches_its_goal(task, request):
         for action in goal.script:
             _, _, _, _, info = env.step(action)
         assert info["chamfer_distance"] < 1e-4 and info["success"], (task, name, info)
+        if task == "write":  # every goal scores itself above the untouched start
+            assert info["soft_iou_goal_self"] > info["soft_iou_start"], (name, info)

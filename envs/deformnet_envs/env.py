@@ -107,6 +107,7 @@ class DeformableEnv(gym.Env):
         self.sim = _make_backend(backend, self.scene, device)
         self.sim.park_tools()
         self._initial_state = self.sim.get_state()
+        self._initial_particles = np.asarray(self.sim.particle_positions(), dtype=np.float32).copy()
         self._intrinsics = self.sim.intrinsics()
         self._extrinsics = self.sim.extrinsics()
         self._siou_bounds, self._siou_resolution = self.task.soft_iou_grid(self.scene)
@@ -117,6 +118,7 @@ class DeformableEnv(gym.Env):
         )
         self._goals: dict[str, Goal] = {}  # loaded or made on first use
         self._goal_self_iou: dict[str, float] = {}
+        self._start_iou: dict[str, float] = {}
 
         box = lambda lo, hi, shape, dtype=np.float32: spaces.Box(lo, hi, shape, dtype)  # noqa: E731
         self.action_space = box(-1.0, 1.0, (self.task.action_dim,))
@@ -162,9 +164,14 @@ class DeformableEnv(gym.Env):
             if goal.particles.shape != (self.sim.num_particles, 3):
                 raise RuntimeError(f"goal cache {path}: particles {goal.particles.shape} do not fit this scene")
             self._goals[name] = goal
-            # PlasticineLab's SIoU of a set with itself is < 1; success for SIoU tasks is relative to it.
+            # PlasticineLab's SIoU of a set with itself is < 1, and the untouched start already overlaps the goal
+            # by most of that: success for SIoU tasks is relative to both (see _metrics).
             self._goal_self_iou[name] = float(
                 soft_iou(goal.particles, goal.particles, self._siou_bounds, self._siou_resolution)
+            )
+            self._start_iou[name] = float(
+                soft_iou(self._initial_particles, goal.particles, self._siou_bounds,
+                         self._siou_resolution)
             )
         return self._goals[name]
 
@@ -318,5 +325,7 @@ class DeformableEnv(gym.Env):
         else:
             m["cost"] = 1.0 - m["soft_iou"]
             m["soft_iou_goal_self"] = self._goal_self_iou[self.goal.name]
-            m["success"] = m["soft_iou"] >= self.task.success_threshold * m["soft_iou_goal_self"]
+            m["soft_iou_start"] = start = self._start_iou[self.goal.name]
+            # the share of the way from the start's SIoU to the goal's own: the start itself scores 0
+            m["success"] = m["soft_iou"] >= start + self.task.success_threshold * (m["soft_iou_goal_self"] - start)
         return m

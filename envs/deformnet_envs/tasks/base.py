@@ -64,7 +64,9 @@ class DeformableTask(abc.ABC):
         metric: ``"chamfer_distance"`` (cost = CD, metres), ``"soft_iou"`` (cost = 1 - SIoU) or ``"d2cd"``
             (cost = D2CD to the goal's target region, metres; see :meth:`goal_region`).
         success_threshold: success when CD (or D2CD) < threshold (metres), or, for SIoU, when
-            ``SIoU(particles, goal) >= threshold * SIoU(goal, goal)`` (a set's SIoU with itself is < 1).
+            ``SIoU(particles, goal) >= s0 + threshold * (SIoU(goal, goal) - s0)`` with ``s0`` the untouched
+            start's ``SIoU(start, goal)``: that share of the way from the start to the goal's own score (a
+            set's SIoU with itself is < 1, and the start overlaps the goal by most of it).
         max_steps: primitives per episode before truncation.
         test_goals: names of the goals held out of training (the rest are training goals).
     """

@@ -7,10 +7,16 @@ depth (tip 1.2 cm above the table, 8 mm into the untouched slab), moves to the e
 rises back above the clay and is parked.
 
 Cost: ``1 - SIoU`` (paper: "the particle distances vary due to different writing orders for the same
-character. Thus, we just employ SIoU"), on a 20^3 grid of 6 mm cubic cells over
-``x, y in [-0.06, 0.06]``, ``z in [-0.005, 0.115]`` m. PlasticineLab's SIoU of a set with itself is below 1
-wherever cell counts differ (about 0.3-0.5 here), so success compares with the goal's own SIoU: success
-when ``SIoU(particles, goal) >= 0.9 * SIoU(goal, goal)``.
+character. Thus, we just employ SIoU"), on a 40^3 grid of 3 mm cubic cells over
+``x, y in [-0.06, 0.06]``, ``z in [-0.005, 0.115]`` m: about PlasticineLab's cell relative to the domain
+(64 cells across it; 0.2 m / 64 = 3.1 mm). The earlier 20^3 grid (6 mm) ranked the untouched slab *above*
+the goal itself for three of the six goals (``V``, a test goal: SIoU 0.298 against the goal's own 0.279;
+``I``, ``L``), so 1 - SIoU rewarded not writing; at 40^3 every goal scores itself above the start
+(``V`` 0.131 against 0.112, ``plus`` 0.234 against 0.177). PlasticineLab's SIoU of a set with itself is below 1
+wherever cell counts differ (about 0.13-0.23 here), and the untouched slab already scores most of that
+against every goal (an absolute ``>= 0.9 * SIoU(goal, goal)`` was met by the start state on every test
+episode), so success is 90% of the way from the start's SIoU ``s0`` to the goal's own:
+``SIoU(particles, goal) >= s0 + 0.9 * (SIoU(goal, goal) - s0)``.
 """
 from __future__ import annotations
 
@@ -34,7 +40,7 @@ class WriteTask(DeformableTask):
     action_names = ("x0", "y0", "x1", "y1")
     camera_elevation_deg = 60.0
     metric = "soft_iou"
-    success_threshold = 0.9  # fraction of the goal's self-SIoU
+    success_threshold = 0.9  # share of the way from the start's SIoU to the goal's self-SIoU
     max_steps = 4
     test_goals = ("V", "plus")
 
@@ -51,7 +57,7 @@ class WriteTask(DeformableTask):
         )
 
     def soft_iou_grid(self, spec):
-        return ((-0.06, -0.06, -0.005), (0.06, 0.06, 0.115)), 20
+        return ((-0.06, -0.06, -0.005), (0.06, 0.06, 0.115)), 40
 
     def to_physical(self, action: np.ndarray) -> dict[str, float]:
         a = 0.035 * np.asarray(action, dtype=np.float64)
