@@ -157,3 +157,12 @@ def test_the_stop_gate_is_on_by_default_and_off_for_checkpoints_written_before_i
     assert checkpoint_config({"config": cfg}).planning.stop_margin is None
     with initialize_config_module(config_module="deformnet_recipes.nerf_dy", version_base="1.3"):
         assert compose(config_name="nerf_dy").planning.stop_margin is None
+
+
+def test_decode_initial_is_a_checked_bool_and_false_for_checkpoints_written_before_it():
+    cfg = OmegaConf.to_container(_compose(["task=synthetic_poke", "dynamics.decode_initial=true"]), resolve=True)
+    assert checkpoint_config({"config": cfg}).dynamics.decode_initial is True
+    cfg["dynamics"].pop("decode_initial")  # trained before the option: eq. (4) as written, whatever the default
+    assert checkpoint_config({"config": cfg}).dynamics.decode_initial is False
+    with pytest.raises(ValueError, match="dynamics.decode_initial: expected true or false, got 'yes'"):
+        validate_config(_compose(["dynamics.decode_initial=yes"]))
