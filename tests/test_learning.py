@@ -25,7 +25,7 @@ def test_deformnet_beats_noop_on_synthetic_poke_test_goals(tmp_path):
     assert len(results["No-op"]["episodes"]) >= 20
     assert deformnet_cd < noop_cd, f"DeformNet CD {deformnet_cd:.5f} m is not below No-op's {noop_cd:.5f} m"
     assert results["DeformNet"]["reduction"]["low"] > 0, results["DeformNet"]["reduction"]
-    assert deformnet_cd / noop_cd < 0.6, f"DeformNet at {deformnet_cd / noop_cd:.2f}x the No-op cost (measured 0.44x, 0.54x with the stop gate)"
+    assert deformnet_cd / noop_cd < 0.6, f"DeformNet at {deformnet_cd / noop_cd:.2f}x the No-op cost (measured 0.44x, 0.54x with the stop gate, 0.45x with decode_initial)"
     diagnostics = json.loads((tmp_path / "metrics.json").read_text())["diagnostics"][-1]
     # the rungs under it: the NeRF sees the object, the reward head ranks states on the test goals
     assert diagnostics["nerf/object_psnr"] > diagnostics["nerf/object_psnr_background"]

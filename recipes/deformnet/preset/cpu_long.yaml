@@ -19,7 +19,7 @@ dynamics:
   updates: 1200
   # decode the first posterior too (DreamerV2's way): measured on this preset, seed 0, it left Poke level and
   # lowered the cost on Pinch (0.70x -> 0.66x the No-op's), Pile, Transport and Push (README, "Decoding the
-  # first posterior"); the quickstart (`cpu`) and SyntheticPoke keep eq. (4) as written, not re-measured
+  # first posterior"); SyntheticPoke sets it too; the quickstart (`cpu`) keeps eq. (4) as written, not re-measured
   decode_initial: true
 evaluation:
   episodes: 10
