@@ -412,14 +412,16 @@ def _cost_trace(episode_row: Mapping, cost_name: str, where: str) -> np.ndarray:
     return 1.0 - values if source != cost_name else values
 
 
-def gate_replay(episodes: Sequence[Mapping], metrics: Sequence[str], margin: float) -> dict:
+def gate_replay(episodes: Sequence[Mapping], metrics: Sequence[str], margin: float, *, check: bool = False) -> dict:
     """Replay the stop gate on episodes evaluated with its gain logged (``planning.stop_margin=-inf``).
 
     Each row carries ``per_step`` (the cost's trace) and ``predicted_gain`` (the model's gain at every
     decision). A gate with ``margin`` ends an episode before the first decision whose gain is ``<= margin``,
     so its final cost is the trace's value at that decision; the policy's choices up to there are the same
     (it acts the same until it stops), so the replay is what the gated run gives, without re-running the
-    simulator. Use it to see what the gate does, not to pick a margin on the goals it is scored on.
+    simulator. Use it to see what the gate does, not to pick a margin on the goals it is scored on. With
+    ``check`` it replays ``planning.stop_check`` too: rows also carry ``predicted_gain_check`` (the other
+    head's gain), and a decision stops when either gain is ``<=`` its margin (``margin``, 0 for the check).
 
     Returns:
         dict with ``costs`` (per episode, the gated final cost), ``steps`` (steps it kept),
@@ -427,13 +429,17 @@ def gate_replay(episodes: Sequence[Mapping], metrics: Sequence[str], margin: flo
         change of the cost, a decrease being a gain; ``nan`` without decisions) and ``decisions``.
 
     Raises:
-        ValueError: a row without ``predicted_gain`` or without the cost's trace.
+        ValueError: a row without ``predicted_gain`` (or, with ``check``, without ``predicted_gain_check`` of
+            the same length), or without the cost's trace.
 
     Examples:
         >>> rows = [{"per_step": {"chamfer_distance": [2.0, 1.0, 3.0]}, "predicted_gain": [0.5, -0.1]}]
         >>> out = gate_replay(rows, ["chamfer_distance"], 0.0)
         >>> out["costs"], out["steps"], out["agreement"]
         ([1.0], [1], 1.0)
+        >>> rows[0]["predicted_gain_check"] = [-0.2, 0.3]
+        >>> gate_replay(rows, ["chamfer_distance"], 0.0, check=True)["costs"]
+        [2.0]
     """
     name = cost_metric_name(metrics)
     costs, kept, agree, decisions = [], [], 0, 0
@@ -443,7 +449,14 @@ def gate_replay(episodes: Sequence[Mapping], metrics: Sequence[str], margin: flo
             raise ValueError(f"episodes[{i}]: needs 'predicted_gain' and a 'per_step' trace of "
                              f"{cost_source(name)!r}; evaluate with planning.stop_margin=-inf to log the gain")
         cost = _cost_trace(ep, name, f"episodes[{i}]")
-        stop = min(next((k for k, g in enumerate(gains) if g <= margin), len(cost) - 1), len(cost) - 1)
+        stops = [g <= margin for g in gains]
+        if check:
+            checks = ep.get("predicted_gain_check")
+            if checks is None or len(checks) != len(gains):
+                raise ValueError(f"episodes[{i}]: check=True needs 'predicted_gain_check' beside 'predicted_gain' "
+                                 "(as many); evaluate with planning.stop_margin=-inf planning.stop_check=true")
+            stops = [s or c <= 0 for s, c in zip(stops, checks, strict=True)]
+        stop = min(next((k for k, s in enumerate(stops) if s), len(cost) - 1), len(cost) - 1)
         costs.append(float(cost[stop]))
         kept.append(stop)
         for k in range(min(len(gains), len(cost) - 1)):

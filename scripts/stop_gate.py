@@ -26,6 +26,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("files", nargs="+", type=Path, help="metrics.json files evaluated with stop_margin=-inf")
     parser.add_argument("--margin", type=float, default=0.0, help="stop when the predicted gain is <= this")
+    parser.add_argument("--check", action="store_true",
+                        help="replay planning.stop_check too: also stop when the other head's gain is <= 0 "
+                             "(evaluated with planning.stop_check=true)")
     parser.add_argument("--method", default=None, help="the method to replay (default: each file's first)")
     args = parser.parse_args()
     for path in args.files:
@@ -40,7 +43,7 @@ def main() -> None:
         metrics = [cost_source(name)]
         episodes = entry["episodes"]
         try:
-            replay = gate_replay(episodes, metrics, args.margin)
+            replay = gate_replay(episodes, metrics, args.margin, check=args.check)
         except ValueError as err:
             raise SystemExit(f"{path}: {err}") from None
         noop = {"costs": [cost_of(ep, metrics)[1] for ep in methods["No-op"]["episodes"]]}
@@ -48,9 +51,10 @@ def main() -> None:
         noop_mean = float(np.mean(noop["costs"]))
         print(f"{path} ({method}, cost {name}, {len(episodes)} episodes)")
         for label, costs, steps in (("ungated", ungated["costs"], ungated["steps"]),
-                                    (f"gate {args.margin:g}", replay["costs"], replay["steps"])):
+                                    (f"gate {args.margin:g}" + (" +check" if args.check else ""), replay["costs"],
+                                     replay["steps"])):
             r = cost_reduction(costs, noop["costs"])
-            print(f"  {label:>10}: cost / No-op {np.mean(costs) / noop_mean:.2f}, removed {r['mean']:+.2f} "
+            print(f"  {label:>16}: cost / No-op {np.mean(costs) / noop_mean:.2f}, removed {r['mean']:+.2f} "
                   f"[{r['low']:+.2f}, {r['high']:+.2f}], steps {np.mean(steps):.1f}")
         print(f"  predicted gain's sign right on {replay['agreement']:.2f} of {replay['decisions']} steps taken")
 

@@ -268,3 +268,37 @@ def test_stop_gate_with_gain_start_decoded_reads_the_head_at_an_episode_start():
                                                                                                        keepdim=True)
     torch.testing.assert_close(out["predicted_gain"], expected)
     assert not torch.allclose(expected, encoder_reference)  # the test tells the two references apart
+
+
+@pytest.mark.parametrize("objective", ["embedding_distance", "sum"])
+def test_stop_check_asks_the_other_head_and_stops_when_either_expects_no_gain(objective):
+    torch.manual_seed(0)
+    obs = TensorDict({"point_cloud": torch.rand(N, 6), "goal_point_cloud": torch.rand(N, 6),
+                      "state": torch.randn(16).softmax(-1), "belief": torch.randn(8),
+                      "previous_action": torch.zeros(A), "is_init": torch.tensor([False])}, [])
+    model, policy = _gated(objective, float("-inf"), stop_check=True)
+    torch.manual_seed(1)
+    out = policy(obs.clone())
+    assert out["predicted_gain_check"].shape == (1,) and not bool(out["stop"])  # -inf: both logged, never stops
+    with torch.no_grad():
+        state, belief, goal, action = out["state"], out["belief"], out["goal_embedding"], out["action"]
+        logits, next_belief = model.prior._belief_and_logits(state, belief, action)
+        next_state = model.prior_mode(logits)
+        by_reward = model.reward_predictor(next_belief, next_state, goal) - model.reward_predictor(belief, state, goal)
+        by_distance = ((model.embedding_predictor(belief, state) - goal).norm(dim=-1, keepdim=True)
+                       - (model.embedding_predictor(next_belief, next_state) - goal).norm(dim=-1, keepdim=True))
+    gain, check = (by_distance, by_reward) if objective == "embedding_distance" else (by_reward, by_distance)
+    torch.testing.assert_close(out["predicted_gain"], gain)
+    torch.testing.assert_close(out["predicted_gain_check"], check)
+    # a margin the objective's gain passes: the check alone decides, at 0
+    policy.stop_margin = float(gain) - 1.0
+    torch.manual_seed(1)
+    assert bool(policy(obs.clone())["stop"]) is (float(check) <= 0)
+    # a margin the objective's gain does not pass stops whatever the check says
+    policy.stop_margin = float(gain) + 1e-3
+    torch.manual_seed(1)
+    assert bool(policy(obs.clone())["stop"])
+    with pytest.raises(ValueError, match="stop_check=True: the check is part of the stop gate; set stop_margin"):
+        _gated(objective, None, stop_check=True)
+    with pytest.raises(ValueError, match="stop_check: expected a bool, got 1"):
+        _gated(objective, 0.0, stop_check=1)

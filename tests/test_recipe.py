@@ -379,6 +379,14 @@ def test_evaluation_ends_an_episode_where_the_policy_stops_and_keeps_the_random_
 
     (row,), _ = evaluate_policy(env, StopAtSecondStep(), 1, 5, seed=3)
     assert row["steps"] == 2 and row["stopped"] and row["predicted_gain"] == [0.0, -1.0, -2.0]
+    assert "predicted_gain_check" not in row
+
+    class WithCheck(StopAtSecondStep):  # planning.stop_check: the other head's gain is logged beside it
+        def forward(self, td):
+            return super().forward(td).set("predicted_gain_check", torch.tensor([10.0 * self.calls]))
+
+    (checked,), _ = evaluate_policy(env, WithCheck(), 1, 5, seed=3)
+    assert checked["predicted_gain_check"] == [10.0, 20.0, 30.0] and checked["steps"] == 2
     for name in ENV_METRICS:  # the episode ends at the state its second step reached
         assert len(row["per_step"][name]) == 3 and row["per_step"][name][-1] == row[name]
 

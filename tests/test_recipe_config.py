@@ -166,3 +166,15 @@ def test_decode_initial_is_a_checked_bool_and_false_for_checkpoints_written_befo
     assert checkpoint_config({"config": cfg}).dynamics.decode_initial is False
     with pytest.raises(ValueError, match="dynamics.decode_initial: expected true or false, got 'yes'"):
         validate_config(_compose(["dynamics.decode_initial=yes"]))
+
+
+def test_stop_check_is_a_checked_bool_off_by_default_and_needs_the_gate():
+    from deformnet_recipes.deformnet.deformnet_utils import make_policy
+
+    assert _compose([]).planning.stop_check is False
+    with pytest.raises(ValueError, match="planning.stop_check: expected true or false, got 'maybe'"):
+        validate_config(_compose(["planning.stop_check=maybe"]))
+    cfg = _compose(["planning.stop_check=true", "planning.stop_margin=null"])
+    # checked before anything is built (the encoder, model and env are never touched)
+    with pytest.raises(ValueError, match="planning.stop_check=true: the check is part of the stop gate"):
+        make_policy(cfg, None, None, None)

@@ -234,3 +234,10 @@ def test_gate_replay_stops_at_the_first_decision_without_gain_and_scores_siou_as
     assert gate_replay(rows, ["soft_iou"], float("-inf"))["costs"] == pytest.approx([0.6, 0.7])
     with pytest.raises(ValueError, match=r"episodes\[0\]: needs 'predicted_gain'.*stop_margin=-inf"):
         gate_replay([{"per_step": {"soft_iou": [0.2, 0.5]}}], ["soft_iou"], 0.0)
+    # with the other head's check: the first row now stops before its second step (check -0.1), the second
+    # row's check is positive but its own gain already stops it
+    rows[0]["predicted_gain_check"], rows[1]["predicted_gain_check"] = [0.2, -0.1, 0.4], [0.5]
+    out = gate_replay(rows, ["soft_iou"], 0.0, check=True)
+    assert out["costs"] == pytest.approx([0.5, 0.7]) and out["steps"] == [1, 0]
+    with pytest.raises(ValueError, match=r"episodes\[1\]: check=True needs 'predicted_gain_check'"):
+        gate_replay([rows[0], {**rows[1], "predicted_gain_check": []}], ["soft_iou"], 0.0, check=True)

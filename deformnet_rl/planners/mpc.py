@@ -72,7 +72,12 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
        model predicts the chosen action brings the state, under the latent env's objective, and ``stop``
        ``(*batch, 1)`` bool, ``predicted_gain <= stop_margin``: the model expects no improvement from
        acting, so an episode runner may end the episode here (the primitives have no "do nothing" action;
-       the recipe's evaluation honours it, a collector ignores it).
+       the recipe's evaluation honours it, a collector ignores it);
+    7. with ``stop_check`` too, also writes ``predicted_gain_check`` ``(*batch, 1)``: the same action's gain
+       under the *other* head (the reward head's when the objective is the embedding distance, the embedding
+       distance's for ``"sum"`` and ``"terminal"``), and ``stop`` is set when either gain is ``<=`` its
+       margin (``stop_margin`` for the objective's, 0 for the check's; with ``stop_margin=-inf`` neither
+       stops): the policy acts only when both heads expect progress.
 
     The gain compares like with like. For ``objective="embedding_distance"`` it is
     ``|e^(h_t) - g| - |mean_p e^(h'_p) - g|``: the embedding head on the current posterior ``h_t`` against
@@ -115,6 +120,8 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
         gain_start (str, optional): the gain's reference at an episode start for the embedding distance:
             ``"encoder"`` (default; ``e_t``) or ``"decoded"`` (the head on the initial posterior; for models
             trained with ``decode_initial=True``).
+        stop_check (bool, optional): also ask the other head (item 7); needs ``stop_margin``. Defaults to
+            ``False``.
 
     Examples:
         >>> import torch
@@ -148,6 +155,7 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
         stop_margin: float | None = None,
         gain_particles: int = 16,
         gain_start: str = "encoder",
+        stop_check: bool = False,
     ):
         super().__init__()
         if not isinstance(encoder, TensorDictModuleBase):
@@ -170,6 +178,11 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
             raise ValueError(f"gain_particles: expected an int >= 1, got {gain_particles!r}")
         if gain_start not in ("encoder", "decoded"):
             raise ValueError(f"gain_start: expected 'encoder' or 'decoded', got {gain_start!r}")
+        if not isinstance(stop_check, bool):
+            raise ValueError(f"stop_check: expected a bool, got {stop_check!r}")
+        if stop_check and stop_margin is None:
+            raise ValueError("stop_check=True: the check is part of the stop gate; set stop_margin too")
+        self.stop_check = stop_check
         self.gain_start = gain_start
         self.stop_margin = None if stop_margin is None else float(stop_margin)
         self.gain_particles = gain_particles
@@ -190,6 +203,8 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
                          ("next", "state"), ("next", "belief"), ("next", "previous_action")]
         if self.stop_margin is not None:
             self.out_keys += ["predicted_gain", "stop"]
+        if self.stop_check:
+            self.out_keys += ["predicted_gain_check"]
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """The transform that gives the real env zeroed ``state``, ``belief``, ``previous_action`` entries.
@@ -258,23 +273,32 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
         if self.stop_margin is not None:
             gain = self.predicted_gain(state, belief, goal, action, embedding, is_init)
             tensordict.set("predicted_gain", gain)
-            tensordict.set("stop", gain <= self.stop_margin)
+            stop = gain <= self.stop_margin
+            if self.stop_check:
+                other = "sum" if self.planner.env.objective == "embedding_distance" else "embedding_distance"
+                check = self.predicted_gain(state, belief, goal, action, embedding, is_init, objective=other)
+                tensordict.set("predicted_gain_check", check)
+                if self.stop_margin != float("-inf"):  # -inf: both gains logged, never stops
+                    stop = stop | (check <= 0)
+            tensordict.set("stop", stop)
         return tensordict
 
     @torch.no_grad()
     def predicted_gain(self, state: torch.Tensor, belief: torch.Tensor, goal: torch.Tensor,
-                       action: torch.Tensor, embedding: torch.Tensor, is_init: torch.Tensor) -> torch.Tensor:
+                       action: torch.Tensor, embedding: torch.Tensor, is_init: torch.Tensor, *,
+                       objective: str | None = None) -> torch.Tensor:
         """``(*batch, 1)``: how much closer to ``goal`` the model predicts ``action`` brings the posterior
         ``(state, belief)`` of the observation embedded as ``embedding`` (``is_init`` ``(*batch, 1)``: an
-        episode start), under the planner env's objective (see the class docstring)."""
+        episode start), under ``objective`` (default: the planner env's; see the class docstring)."""
         wm = self.world_model
+        objective = self.planner.env.objective if objective is None else objective
         p = self.gain_particles
 
         def repeat(x: torch.Tensor) -> torch.Tensor:
             return x.unsqueeze(0).expand(p, *x.shape)
 
         next_state, next_belief = wm.transition(repeat(state), repeat(belief), repeat(action))
-        if self.planner.env.objective == "embedding_distance":
+        if objective == "embedding_distance":
             decoded = wm.embedding_predictor(belief, state)
             if self.gain_start == "encoder":
                 decoded = torch.where(is_init, embedding, decoded)

@@ -134,6 +134,9 @@ planning:
   # brings the state no closer to the goal than this (objective's unit). null: off; -inf: gain logged, never stops.
   # 0 (stop when no gain is expected) was chosen on the train goals: lower or equal cost on 7 of 8 models (README)
   stop_margin: 0.0
+  # with the gate on, also ask the other head (the reward head when planning with the embedding distance, and the
+  # reverse) about the chosen action, and stop when either expects no gain
+  stop_check: false
 
 evaluation:
   episodes: 2                # closed-loop episodes on the test goals (paper: 100 trajectories)

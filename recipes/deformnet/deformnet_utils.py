@@ -165,7 +165,7 @@ def validate_config(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
             raise ValueError(f"{key}: expected a number >= 0, got {value!r}")
-    for key in ("dynamics.decode_initial", "dynamics.reward_compare"):
+    for key in ("dynamics.decode_initial", "dynamics.reward_compare", "planning.stop_check"):
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, bool):
             raise ValueError(f"{key}: expected true or false, got {value!r}")
@@ -465,6 +465,9 @@ def planner_seed(cfg: DictConfig) -> int:
 
 def make_policy(cfg: DictConfig, encoder, world_model, env):
     """The MPC policy for the configured planner, or ``None`` (random actions) for ``planner=random``."""
+    if cfg.planning.stop_check and cfg.planning.stop_margin is None and cfg.planner not in ("random", "sim_oracle"):
+        raise ValueError("planning.stop_check=true: the check is part of the stop gate, which planning.stop_margin=null "
+                         "turns off; set planning.stop_margin (e.g. 0) or planning.stop_check=false")
     if cfg.planner == "sim_oracle":
         return make_oracle_policy(cfg, env)
     planner = make_planner(cfg, world_model, env.action_spec)
@@ -480,7 +483,8 @@ def make_policy(cfg: DictConfig, encoder, world_model, env):
         return LatentMPCPolicy(encoder_module, planner)
     return DeformNetMPCPolicy(encoder_module, world_model, planner,
                               stop_margin=None if stop_margin is None else float(stop_margin),
-                              gain_start="decoded" if cfg.dynamics.decode_initial else "encoder")
+                              gain_start="decoded" if cfg.dynamics.decode_initial else "encoder",
+                              stop_check=cfg.planning.stop_check)
 
 
 class _ActionSpecOnly:

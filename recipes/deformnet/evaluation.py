@@ -33,7 +33,8 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
         ``start_success``) and after every step (``per_step``: metric -> its start value, then one value
         per step), and per episode the ``(T+1, V, H, W, 3)`` views and the goal's views. A policy with the
         stop gate (``planning.stop_margin``) ends an episode before a step it writes ``stop=True`` for; its
-        rows also hold ``predicted_gain`` (one per decision, the stopping one included) and ``stopped``.
+        rows also hold ``predicted_gain`` (one per decision, the stopping one included) and ``stopped``, and
+        with ``planning.stop_check`` ``predicted_gain_check`` (the other head's gain, one per decision).
     """
     stateful = policy is not None and hasattr(policy, "make_tensordict_primer")
     run_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if stateful else env
@@ -41,7 +42,7 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
     for i in tqdm(range(episodes), desc=desc, unit="episode"):
         run_env.set_seed(seed + i)
         torch.manual_seed(seed + i)  # the random policy samples the action spec from torch's global generator
-        td, first, gains, stopped = _run_episode(run_env, policy, max_steps)
+        td, first, gains, checks, stopped = _run_episode(run_env, policy, max_steps)
         last = td[-1]["next"] if td is not None else first
         row = {name: float(last[name]) for name in ENV_METRICS}
         row.update(steps=0 if td is None else int(td.shape[0]), success=bool(last["success"]),
@@ -56,6 +57,8 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
                            for name in ENV_METRICS}
         if gains:  # a gated MPC policy (planning.stop_margin): its predicted gain at every decision
             row.update(predicted_gain=gains, stopped=stopped)
+        if checks:  # planning.stop_check: the other head's gain of the same actions
+            row["predicted_gain_check"] = checks
         results.append(row)
         views = first["rgb"][None] if td is None else torch.cat([td["rgb"][:1], td["next", "rgb"]], dim=0)
         trajectories.append({"views": views.numpy(), "goal": first["goal_rgb"].numpy(), "metrics": row})
@@ -67,12 +70,13 @@ def _run_episode(env, policy, max_steps: int):
     except that it also ends, before acting, when the policy writes ``stop=True`` (the gate of
     :class:`~deformnet_rl.planners.DeformNetMPCPolicy`; ``rollout`` cannot skip a step).
 
-    Returns ``(steps, first, gains, stopped)``: the ``(T,)`` stacked steps (``None`` when it stopped before
-    the first), the first step's root (the reset observation), the policy's ``predicted_gain`` at every
-    decision (empty without a gate) and whether the policy stopped it.
+    Returns ``(steps, first, gains, checks, stopped)``: the ``(T,)`` stacked steps (``None`` when it stopped
+    before the first), the first step's root (the reset observation), the policy's ``predicted_gain`` and
+    ``predicted_gain_check`` at every decision (empty without a gate, or without the check) and whether the
+    policy stopped it.
     """
     td = env.reset()
-    first, steps, gains, stopped = None, [], [], False
+    first, steps, gains, checks, stopped = None, [], [], [], False
     for _ in range(max_steps):
         if policy is None:
             env.rand_action(td)
@@ -82,6 +86,8 @@ def _run_episode(env, policy, max_steps: int):
             first = td
         if "predicted_gain" in td.keys():
             gains.append(float(td["predicted_gain"].reshape(-1)[0]))
+        if "predicted_gain_check" in td.keys():
+            checks.append(float(td["predicted_gain_check"].reshape(-1)[0]))
         if "stop" in td.keys() and bool(td["stop"].all()):
             stopped = True
             break
@@ -92,7 +98,7 @@ def _run_episode(env, policy, max_steps: int):
         td = env.step_mdp(td)
     if first is None:  # max_steps == 0
         first = td
-    return (torch.stack(steps) if steps else None), first, gains, stopped
+    return (torch.stack(steps) if steps else None), first, gains, checks, stopped
 
 
 def noop_episodes(episodes: list[dict]) -> list[dict]:
