@@ -21,5 +21,11 @@ dynamics:
   # lowered the cost on Pinch (0.70x -> 0.66x the No-op's), Pile, Transport and Push (README, "Decoding the
   # first posterior"); SyntheticPoke sets it too; the quickstart (`cpu`) keeps eq. (4) as written, not re-measured
   decode_initial: true
+planning:
+  # the gate acts only when the reward head agrees with the embedding distance: decided on the train goals, where it
+  # never raised the cost (11 (task, objective) pairs, seed 0) and lowered it on Pile, Transport and Push (README,
+  # "Asking the other head too"); on the test goals it pulls Pile and Push toward No-op and stops Transport's
+  # good first pushes
+  stop_check: true
 evaluation:
   episodes: 10
