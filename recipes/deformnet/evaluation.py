@@ -42,7 +42,7 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
     for i in tqdm(range(episodes), desc=desc, unit="episode"):
         run_env.set_seed(seed + i)
         torch.manual_seed(seed + i)  # the random policy samples the action spec from torch's global generator
-        td, first, gains, checks, stopped = _run_episode(run_env, policy, max_steps)
+        td, first, logged, stopped = _run_episode(run_env, policy, max_steps)
         last = td[-1]["next"] if td is not None else first
         row = {name: float(last[name]) for name in ENV_METRICS}
         row.update(steps=0 if td is None else int(td.shape[0]), success=bool(last["success"]),
@@ -55,14 +55,16 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
         # the metrics at the start and after every step: which step helps and which undoes it
         row["per_step"] = {name: [float(first[name]), *([] if td is None else td["next", name].reshape(-1).tolist())]
                            for name in ENV_METRICS}
-        if gains:  # a gated MPC policy (planning.stop_margin): its predicted gain at every decision
-            row.update(predicted_gain=gains, stopped=stopped)
-        if checks:  # planning.stop_check: the other head's gain of the same actions
-            row["predicted_gain_check"] = checks
+        if logged:  # a gated MPC policy (planning.stop_margin): its predicted gain(s) at every decision
+            row.update(logged, stopped=stopped)
         results.append(row)
         views = first["rgb"][None] if td is None else torch.cat([td["rgb"][:1], td["next", "rgb"]], dim=0)
         trajectories.append({"views": views.numpy(), "goal": first["goal_rgb"].numpy(), "metrics": row})
     return results, trajectories
+
+
+# what the stop gate of DeformNetMPCPolicy writes per decision: its gain, and with stop_check the other head's
+GATE_KEYS = ("predicted_gain", "predicted_gain_check")
 
 
 def _run_episode(env, policy, max_steps: int):
@@ -70,13 +72,12 @@ def _run_episode(env, policy, max_steps: int):
     except that it also ends, before acting, when the policy writes ``stop=True`` (the gate of
     :class:`~deformnet_rl.planners.DeformNetMPCPolicy`; ``rollout`` cannot skip a step).
 
-    Returns ``(steps, first, gains, checks, stopped)``: the ``(T,)`` stacked steps (``None`` when it stopped
-    before the first), the first step's root (the reset observation), the policy's ``predicted_gain`` and
-    ``predicted_gain_check`` at every decision (empty without a gate, or without the check) and whether the
-    policy stopped it.
+    Returns ``(steps, first, logged, stopped)``: the ``(T,)`` stacked steps (``None`` when it stopped
+    before the first), the first step's root (the reset observation), each of :data:`GATE_KEYS` the policy
+    wrote -> its value at every decision (empty without a gate) and whether the policy stopped it.
     """
     td = env.reset()
-    first, steps, gains, checks, stopped = None, [], [], [], False
+    first, steps, logged, stopped = None, [], {}, False
     for _ in range(max_steps):
         if policy is None:
             env.rand_action(td)
@@ -84,10 +85,9 @@ def _run_episode(env, policy, max_steps: int):
             td.update(policy(td))
         if first is None:
             first = td
-        if "predicted_gain" in td.keys():
-            gains.append(float(td["predicted_gain"].reshape(-1)[0]))
-        if "predicted_gain_check" in td.keys():
-            checks.append(float(td["predicted_gain_check"].reshape(-1)[0]))
+        for key in GATE_KEYS:
+            if key in td.keys():
+                logged.setdefault(key, []).append(float(td[key].reshape(-1)[0]))
         if "stop" in td.keys() and bool(td["stop"].all()):
             stopped = True
             break
@@ -98,7 +98,7 @@ def _run_episode(env, policy, max_steps: int):
         td = env.step_mdp(td)
     if first is None:  # max_steps == 0
         first = td
-    return (torch.stack(steps) if steps else None), first, gains, checks, stopped
+    return (torch.stack(steps) if steps else None), first, logged, stopped
 
 
 def noop_episodes(episodes: list[dict]) -> list[dict]:
