@@ -189,6 +189,31 @@ def test_unstable_step_truncates_with_a_flag_and_the_env_stays_usable(pinch, mon
     assert not info["unstable"] and not truncated and np.isfinite(obs["particles"]).all()
 
 
+def test_one_step_model_scores_each_candidate_as_a_step_would_and_restores_the_state(pinch):
+    from torchrl.data import Bounded
+
+    from deformnet_rl.planners.oracle import SimOraclePolicy
+
+    obs, info = pinch.reset(seed=0)
+    model = pinch.one_step_model()
+    actions = torch.stack([torch.as_tensor(CENTRAL_PINCH), torch.tensor([0.9, 0.9, 1.0, 0.0, 1.0])])
+    observation = torch.zeros(2, 3)
+    out, reward = model(observation, actions)
+    assert out is observation and reward.shape == (2, 1) and model.calls == 2
+    np.testing.assert_array_equal(pinch.sim.particle_positions(), obs["particles"])  # the state is restored
+    # the far, open, high pinch barely touches the cube; the central one deforms it: different costs
+    assert abs(float(reward[0] - reward[1])) > 1e-4
+    _, r, _, _, _ = pinch.step(CENTRAL_PINCH)
+    assert float(reward[0]) == pytest.approx(r, abs=1e-6)  # what the env's step scores (reruns agree to 6e-8 m)
+    with pytest.raises(ValueError, match="non-finite"):
+        model(observation, torch.full((2, 5), float("nan")))
+    with pytest.raises(ValueError, match=r"expected \(\.\.\., 5\)"):
+        model(observation, torch.zeros(2, 4))
+    with pytest.raises(ValueError, match="at most 1 step"):
+        SimOraclePolicy(model, Bounded(-1.0, 1.0, shape=(5,)), planning_horizon=2, optim_steps=1,
+                        num_candidates=4, top_k=2)
+
+
 def test_episode_truncates_at_max_steps(pinch):
     default, pinch.max_steps = pinch.max_steps, 2  # two primitives keep the test short
     try:

@@ -22,7 +22,9 @@ class SimOraclePolicy(TensorDictModuleBase):
     Args:
         dynamics: ``forward(observation (*B, n), action (*B, m)) -> (next_observation, reward (*B, 1))``
             whose observation is ``cat(particles.flatten(), goal_particles.flatten())`` (e.g.
-            ``deformnet_envs.synthetic_poke.SyntheticPokeDynamics``).
+            ``deformnet_envs.synthetic_poke.SyntheticPokeDynamics``, or a Genesis task's
+            ``DeformableEnv.one_step_model()``, which plans from the simulator's state, horizon 1 only:
+            a model with ``max_horizon`` is checked against ``planning_horizon``).
         action_spec: the real env's bounded action spec ``(m,)``.
         planner_kwargs: :class:`~deformnet_rl.planners.ICEMPlanner` arguments (``planning_horizon``,
             ``optim_steps``, ``num_candidates``, ``top_k``, ...).
@@ -46,6 +48,11 @@ class SimOraclePolicy(TensorDictModuleBase):
                  goal_particles_key: NestedKey = "goal_particles", action_key: NestedKey = "action",
                  **planner_kwargs):
         super().__init__()
+        horizon = planner_kwargs.get("planning_horizon")
+        max_horizon = getattr(dynamics, "max_horizon", None)
+        if max_horizon is not None and (horizon is None or horizon > max_horizon):
+            raise ValueError(f"SimOraclePolicy: {type(dynamics).__name__} plans at most {max_horizon} step(s) ahead; "
+                             f"got planning_horizon={horizon}")
         low, high = action_spec.space.low, action_spec.space.high
         self.dynamics = dynamics
         self._low, self._high = low, high

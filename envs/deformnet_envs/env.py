@@ -27,7 +27,7 @@ from deformnet_envs.rig import camera_ring, random_lights
 from deformnet_envs.tasks.base import PRESETS, DeformableTask, Preset
 from deformnet_rl.metrics import chamfer_distance, d2cd, earth_movers_distance, soft_iou
 
-__all__ = ["DeformableEnv"]
+__all__ = ["DeformableEnv", "SimulatorStepModel"]
 
 # Exact EMD is O(P^2) memory and time; it is reported on a fixed subsample of this many particles.
 _EMD_POINTS = 1024
@@ -266,6 +266,10 @@ class DeformableEnv(gym.Env):
         rgb = self._last_views[0] if self._last_views is not None else self.sim.render()[0]
         return np.concatenate(list(rgb), axis=1)
 
+    def one_step_model(self) -> SimulatorStepModel:
+        """The true simulator as a one-step model for planners: see :class:`SimulatorStepModel`."""
+        return SimulatorStepModel(self)
+
     # -- internals ------------------------------------------------------------------------------------
     def _check_action(self, action) -> np.ndarray:
         if isinstance(action, torch.Tensor):
@@ -329,3 +333,58 @@ class DeformableEnv(gym.Env):
             # the share of the way from the start's SIoU to the goal's own: the start itself scores 0
             m["success"] = m["soft_iou"] >= start + self.task.success_threshold * (m["soft_iou_goal_self"] - start)
         return m
+
+
+class SimulatorStepModel(torch.nn.Module):
+    """The env's simulator as a planning model of horizon 1 (the ``sim_oracle`` bound on Genesis tasks).
+
+    ``forward(observation (N, n), action (N, m)) -> (observation, reward (N, 1))`` runs each of the ``N``
+    actions from the simulator's **current** state (the env's, at the time of the call), one after the
+    other, restoring that state before each and after the last; the reward is ``-cost`` of the result
+    against the episode's goal, as :meth:`DeformableEnv.step` would score it (an unstable step is undone
+    there, so it scores the current cost). The observation is passed through unread: the state lives in
+    the simulator. Genesis on ``gs.cpu`` runs one scene at a time, so a call costs ``N`` primitives (about
+    1-2 s each at the cpu preset), and a horizon beyond 1 would need a scene per candidate:
+    ``max_horizon = 1``, which :class:`~deformnet_rl.planners.oracle.SimOraclePolicy` checks.
+
+    Examples:
+        >>> env = DeformableEnv(Pinch)  # doctest: +SKIP
+        >>> obs, info = env.reset(options={"goal": "diagonal"})  # doctest: +SKIP
+        >>> _, reward = env.one_step_model()(torch.zeros(2, 1), torch.zeros(2, 6))  # doctest: +SKIP
+        >>> reward.shape  # doctest: +SKIP
+        torch.Size([2, 1])
+    """
+
+    max_horizon = 1
+
+    def __init__(self, env: DeformableEnv):
+        super().__init__()
+        self._env = env
+        self.calls = 0  # primitives simulated so far (the oracle's cost, for benchmarks)
+
+    @torch.no_grad()
+    def forward(self, observation: torch.Tensor, action: torch.Tensor):
+        env = self._env
+        if env.goal is None:
+            raise RuntimeError("SimulatorStepModel: the env has no episode (call reset() first)")
+        dim = env.task.action_dim
+        if action.ndim < 1 or action.shape[-1] != dim:
+            raise ValueError(f"SimulatorStepModel: action: expected (..., {dim}), got {tuple(action.shape)}")
+        flat = action.detach().reshape(-1, dim).cpu().double().numpy()
+        if not np.isfinite(flat).all():
+            raise ValueError("SimulatorStepModel: action: non-finite entries (NaN/inf)")
+        base = env.sim.get_state()
+        current = env._metrics(env.sim.particle_positions())["cost"]
+        costs = np.empty(len(flat))
+        try:
+            for i, a in enumerate(np.clip(flat, -1.0, 1.0)):
+                env.sim.set_state(base)
+                env.task.execute(env.sim, a)
+                self.calls += 1
+                particles = env.sim.particle_positions()
+                stable = env._is_stable(particles, env.sim.particle_velocities())
+                costs[i] = env._metrics(particles)["cost"] if stable else current
+        finally:
+            env.sim.set_state(base)  # tools included: they were parked there
+        reward = -torch.as_tensor(costs, dtype=torch.float32).reshape(*action.shape[:-1], 1)
+        return observation, reward.to(action.device)
