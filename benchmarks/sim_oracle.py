@@ -23,6 +23,7 @@ Usage::
 
     python benchmarks/sim_oracle.py --task pile                       # 2 episodes (one per test goal)
     python benchmarks/sim_oracle.py --task pinch poke --episodes 4 --json out.json --markdown out.md
+    python benchmarks/sim_oracle.py --from-json a.json b.json --markdown all.md --figure all.png  # no simulation
 """
 from __future__ import annotations
 
@@ -144,6 +145,43 @@ def markdown(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def cost_by_step(result: dict, row: str) -> np.ndarray:
+    """Mean cost after each step ÷ the mean No-op cost; an episode that ended keeps its last cost."""
+    traces = result["rows"][row]["traces"]
+    steps = max(len(t) for t in result["rows"]["Oracle"]["traces"] + result["rows"]["Random"]["traces"])
+    padded = np.array([t + [t[-1]] * (steps - len(t)) for t in traces])
+    noop = np.mean([t[0] for t in result["rows"]["No-op"]["traces"]])
+    return padded.mean(0) / noop
+
+
+def figure(results: list[dict], path: Path) -> None:
+    """One panel per task: cost after each step ÷ No-op's for Random, the oracle and the gated oracle."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(3, len(results))
+    rows = -(-len(results) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.7 * rows), squeeze=False)
+    for ax in axes.flat[len(results):]:
+        ax.axis("off")
+    for ax, r in zip(axes.flat, results, strict=False):  # spare panels are off
+        for row, style in (("Random", "C3:"), ("Oracle", "C0-"), ("Oracle, gate", "C2--")):
+            y = cost_by_step(r, row)
+            ax.plot(range(len(y)), y, style, marker="o", ms=3, label=row)
+        ax.axhline(1.0, color="k", lw=0.8, label="No-op")
+        ax.set_title(f"{r['task']} ({r['candidates']}×{r['iterations']}, {r['episodes']} ep.)", fontsize=9)
+        ax.set_xlabel("step")
+        ax.set_ylim(0, 2.0)
+    for row in axes:
+        row[0].set_ylabel("cost ÷ No-op cost")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", nargs="+", default=list(GENESIS_TASKS), choices=GENESIS_TASKS)
@@ -153,7 +191,18 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=2, help="iCEM iterations per step")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--markdown", type=Path, default=None)
+    parser.add_argument("--figure", type=Path, default=None, help="cost after each step, one panel per task (png)")
+    parser.add_argument("--from-json", type=Path, nargs="+", default=None,
+                        help="re-tabulate and plot earlier --json outputs instead of simulating")
     args = parser.parse_args()
+    if args.from_json:
+        results = [r for f in args.from_json for r in json.loads(f.read_text())]
+        print(markdown(results))
+        if args.markdown:
+            args.markdown.write_text(markdown(results) + "\n")
+        if args.figure:
+            figure(results, args.figure)
+        return
     if args.episodes < 1 or args.candidates < 2 or args.iterations < 1:
         parser.error("--episodes >= 1, --candidates >= 2 and --iterations >= 1")
     results = []
@@ -174,6 +223,8 @@ def main() -> None:
     print("\n" + table)
     if args.markdown:
         args.markdown.write_text(table + "\n")
+    if args.figure:
+        figure(results, args.figure)
 
 
 if __name__ == "__main__":

@@ -434,9 +434,9 @@ def make_oracle_policy(cfg: DictConfig, env, *, required: bool = True):
     """iCEM with the planning settings of ``cfg`` on the task's true simulator (``planner=sim_oracle``).
 
     Only tasks whose env offers a cheap batched model (``oracle_dynamics()``: SyntheticPoke) have one; on
-    the Genesis tasks a sim oracle would step a copy of the scene per candidate, which
-    ``benchmarks/learning.py`` leaves out on this CPU. Returns ``None`` when ``required`` is false and the task
-    has none.
+    the Genesis tasks each candidate is a primitive on the one CPU scene (``DeformableEnv.one_step_model()``,
+    horizon 1, about 1 s a candidate), which ``benchmarks/sim_oracle.py`` runs at a small population instead of
+    every evaluation. Returns ``None`` when ``required`` is false and the task has none.
     """
     from deformnet_rl.planners.oracle import SimOraclePolicy
 
