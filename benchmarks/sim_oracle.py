@@ -128,8 +128,8 @@ def bench_task(task: str, *, preset: str, episodes: int, candidates: int, iterat
 
 
 def markdown(results: list[dict]) -> str:
-    lines = ["| task | cost | No-op | Random | Oracle (removed) | Oracle, gate (removed) | oracle steps kept "
-             "(gate) | episodes | candidates simulated (s each) |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| task | cost | iCEM budget | No-op | Random | Oracle (removed) | Oracle, gate (removed) | oracle steps "
+             "kept (gate) | episodes | candidates simulated (s each) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         rows = r["rows"]
 
@@ -138,7 +138,8 @@ def markdown(results: list[dict]) -> str:
             return f"{rows[name]['ratio']:.2f} ({red['mean']:+.2f} [{red['low']:+.2f}, {red['high']:+.2f}])"
 
         cost = {"chamfer_distance": "CD", "soft_iou": "1 − SIoU", "d2cd": "D2CD"}.get(r["metric"], r["metric"])
-        lines.append(f"| {r['task']} | {cost} | 1 | {rows['Random']['ratio']:.2f} | {cell('Oracle')} | "
+        lines.append(f"| {r['task']} | {cost} | {r['candidates']} × {r['iterations']} | 1 | "
+                     f"{rows['Random']['ratio']:.2f} | {cell('Oracle')} | "
                      f"{cell('Oracle, gate')} | {rows['Oracle, gate']['steps']:.1f} of "
                      f"{rows['Oracle']['steps']:.1f} | {r['episodes']} | {r['simulated_candidates']} "
                      f"({r['seconds_per_candidate']:.2f}) |")
@@ -155,28 +156,36 @@ def cost_by_step(result: dict, row: str) -> np.ndarray:
 
 
 def figure(results: list[dict], path: Path) -> None:
-    """One panel per task: cost after each step ÷ No-op's for Random, the oracle and the gated oracle."""
+    """One panel per task: cost after each step ÷ No-op's for Random and the oracle (acting every step,
+    and gated), one pair of lines per budget when ``results`` holds several runs of a task."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cols = min(3, len(results))
-    rows = -(-len(results) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.7 * rows), squeeze=False)
-    for ax in axes.flat[len(results):]:
+    tasks = list(dict.fromkeys(r["task"] for r in results))
+    cols = min(3, len(tasks))
+    rows = -(-len(tasks) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.3 * cols, 2.8 * rows), squeeze=False)
+    for ax in axes.flat[len(tasks):]:
         ax.axis("off")
-    for ax, r in zip(axes.flat, results, strict=False):  # spare panels are off
-        for row, style in (("Random", "C3:"), ("Oracle", "C0-"), ("Oracle, gate", "C2--")):
-            y = cost_by_step(r, row)
-            ax.plot(range(len(y)), y, style, marker="o", ms=3, label=row)
+    for ax, task in zip(axes.flat, tasks, strict=False):  # spare panels are off
+        runs = [r for r in results if r["task"] == task]
+        y = cost_by_step(runs[0], "Random")
+        ax.plot(range(len(y)), y, "C3:", marker="o", ms=3, label=f"Random ({runs[0]['episodes']} ep.)")
+        for k, r in enumerate(runs):
+            budget = f"{r['candidates']}×{r['iterations']}, {r['episodes']} ep."
+            for row, style in (("Oracle", "-"), ("Oracle, gate", "--")):
+                y = cost_by_step(r, row)
+                ax.plot(range(len(y)), y, style, color=f"C{2 * k}", marker="o", ms=3, label=f"{row} {budget}")
         ax.axhline(1.0, color="k", lw=0.8, label="No-op")
-        ax.set_title(f"{r['task']} ({r['candidates']}×{r['iterations']}, {r['episodes']} ep.)", fontsize=9)
+        ax.set_title(task, fontsize=9)
         ax.set_xlabel("step")
         ax.set_ylim(0, 2.0)
     for row in axes:
         row[0].set_ylabel("cost ÷ No-op cost")
-    axes[0][0].legend(fontsize=7)
+    axes.flat[0].legend(fontsize=6)
+    fig.suptitle("iCEM on the true simulator, horizon 1, test goals", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
