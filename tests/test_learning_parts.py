@@ -332,6 +332,23 @@ def test_sim_oracle_on_synthetic_poke_finds_the_one_poke_goal():
     assert -reward < 0.3 * env.goal_cost(env._initial, "front")
 
 
+def test_sim_oracle_checks_a_one_step_models_horizon():
+    from deformnet_rl.planners.oracle import SimOraclePolicy
+
+    class OneStep(torch.nn.Module):  # like DeformableEnv.one_step_model(): it can only look one step ahead
+        max_horizon = 1
+
+        def forward(self, obs, action):
+            return obs, -(action - 0.5).abs().sum(-1, keepdim=True)
+
+    spec = Bounded(-1.0, 1.0, shape=(2,))
+    with pytest.raises(ValueError, match="OneStep plans at most 1 step"):
+        SimOraclePolicy(OneStep(), spec, planning_horizon=3, optim_steps=2, num_candidates=8, top_k=2)
+    policy = SimOraclePolicy(OneStep(), spec, planning_horizon=1, optim_steps=4, num_candidates=64, top_k=8, seed=0)
+    action = policy(TensorDict(particles=torch.zeros(1, 3), goal_particles=torch.zeros(1, 3)))["action"]
+    assert torch.allclose(action, torch.full((2,), 0.5), atol=0.15)
+
+
 def test_diagnostics_reject_an_empty_heldout_set_and_an_unknown_goal_split():
     from deformnet_envs.synthetic_poke import SyntheticPokeEnv
     from deformnet_recipes.deformnet.rungs import measure_rungs
