@@ -39,7 +39,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded
 from tqdm import tqdm
 
-from deformnet_recipes.deformnet.deformnet_utils import _genesis_gym_env
+from deformnet_recipes.deformnet.deformnet_utils import _genesis_gym_env, unwrapped_env
 from deformnet_rl.planners.oracle import SimOraclePolicy
 from deformnet_rl.scoring import cost_reduction
 
@@ -54,7 +54,7 @@ def raw_env(task: str, preset: str):
 
     with initialize_config_module(config_module="deformnet_recipes.deformnet", version_base="1.3"):
         cfg = compose(config_name="config", overrides=[f"task={task}", f"preset={preset}"])
-    return _genesis_gym_env(cfg, "test", gym)._env.unwrapped, cfg
+    return unwrapped_env(_genesis_gym_env(cfg, "test", gym)), cfg
 
 
 def run_episode(env, goal: str, act) -> list[float]:
@@ -113,7 +113,7 @@ def bench_task(task: str, *, preset: str, episodes: int, candidates: int, iterat
         rows["Oracle"].append(orc)
         rows["Oracle, gate"].append(gated(orc))
         tqdm.write(f"  {task} episode {i} ({goal}): No-op {rand[0]:.4f}  Random {rand[-1]:.4f}  "
-                   f"Oracle {orc[-1]:.4f} (gate {gated(orc)[-1]:.4f})  costs {np.round(orc, 4).tolist()}")
+                   f"Oracle {orc[-1]:.4f} (gate {rows['Oracle, gate'][-1][-1]:.4f})  costs {np.round(orc, 4).tolist()}")
     noop = np.array([r[0] for r in rows["No-op"]])
     summary = {}
     for name, traces in rows.items():
@@ -204,37 +204,32 @@ def main() -> None:
     parser.add_argument("--from-json", type=Path, nargs="+", default=None,
                         help="re-tabulate and plot earlier --json outputs instead of simulating")
     args = parser.parse_args()
-    if args.from_json:
+    if args.from_json:  # re-tabulate: no simulation
         results = [r for f in args.from_json for r in json.loads(f.read_text())]
-        print(markdown(results))
-        if args.markdown:
-            args.markdown.write_text(markdown(results) + "\n")
-        if args.figure:
-            figure(results, args.figure)
-        return
-    if args.episodes < 1 or args.candidates < 2 or args.iterations < 1:
-        parser.error("--episodes >= 1, --candidates >= 2 and --iterations >= 1")
-    results = []
-    for task in args.task:
-        r = bench_task(task, preset=args.preset, episodes=args.episodes, candidates=args.candidates,
-                       iterations=args.iterations)
-        results.append(r)
-        print(f"== {task}: {r['episodes']} episodes, {r['simulated_candidates']} candidates simulated, "
-              f"{r['seconds_per_candidate']:.2f} s each, oracle {r['oracle_seconds']:.0f} s, env build "
-              f"{r['build_seconds']:.0f} s", flush=True)
-        for name, row in r["rows"].items():
-            red = row["removed"]
-            print(f"   {name:13s} {row['ratio']:.3f} x No-op  removed {red['mean']:+.2f} [{red['low']:+.2f}, "
-                  f"{red['high']:+.2f}]  steps {row['steps']:.1f}", flush=True)
-        if args.json:  # written after every task: a long run keeps what it measured
-            args.json.write_text(json.dumps(results, indent=1))
+    else:
+        if args.episodes < 1 or args.candidates < 2 or args.iterations < 1:
+            parser.error("--episodes >= 1, --candidates >= 2 and --iterations >= 1")
+        results = []
+        for task in args.task:
+            r = bench_task(task, preset=args.preset, episodes=args.episodes, candidates=args.candidates,
+                           iterations=args.iterations)
+            results.append(r)
+            print(f"== {task}: {r['episodes']} episodes, {r['simulated_candidates']} candidates simulated, "
+                  f"{r['seconds_per_candidate']:.2f} s each, oracle {r['oracle_seconds']:.0f} s, env build "
+                  f"{r['build_seconds']:.0f} s", flush=True)
+            for name, row in r["rows"].items():
+                red = row["removed"]
+                print(f"   {name:13s} {row['ratio']:.3f} x No-op  removed {red['mean']:+.2f} [{red['low']:+.2f}, "
+                      f"{red['high']:+.2f}]  steps {row['steps']:.1f}", flush=True)
+            if args.json:  # written after every task: a long run keeps what it measured
+                args.json.write_text(json.dumps(results, indent=1))
+        print()
     table = markdown(results)
-    print("\n" + table)
+    print(table)
     if args.markdown:
         args.markdown.write_text(table + "\n")
     if args.figure:
         figure(results, args.figure)
-
 
 if __name__ == "__main__":
     main()

@@ -197,7 +197,7 @@ class DeformableEnv(gym.Env):
         """The task's cost (the negative reward) of ``particles (P, 3)`` against goal ``name``."""
         saved, self.goal = self.goal, self.get_goal(name)
         try:
-            return float(self._metrics(np.asarray(particles, dtype=np.float32))["cost"])
+            return self._cost(particles)
         finally:
             self.goal = saved
 
@@ -313,6 +313,17 @@ class DeformableEnv(gym.Env):
             "goal_particles": self.goal.particles.copy(),
         }
 
+    def _cost(self, particles: np.ndarray) -> float:
+        """``_metrics(particles)["cost"]`` alone, without the other metrics (the EMD is the slow one): for
+        callers that score many states against the current goal (``goal_cost``, ``SimulatorStepModel``)."""
+        x = torch.from_numpy(np.asarray(particles, dtype=np.float32))
+        if self.task.metric == "chamfer_distance":
+            return float(chamfer_distance(x, torch.from_numpy(self.goal.particles)))
+        if self.task.metric == "d2cd":
+            return float(d2cd(x, self.task.goal_region(self.goal.name)))
+        return 1.0 - float(soft_iou(x, torch.from_numpy(self.goal.particles), self._siou_bounds,
+                                    self._siou_resolution))
+
     def _metrics(self, particles: np.ndarray) -> dict[str, Any]:
         x = torch.from_numpy(np.asarray(particles, dtype=np.float32))
         y = torch.from_numpy(self.goal.particles)
@@ -343,7 +354,7 @@ class SimulatorStepModel(torch.nn.Module):
     other, restoring that state before each and after the last; the reward is ``-cost`` of the result
     against the episode's goal, as :meth:`DeformableEnv.step` would score it (an unstable step is undone
     there, so it scores the current cost). The observation is passed through unread: the state lives in
-    the simulator. Genesis on ``gs.cpu`` runs one scene at a time, so a call costs ``N`` primitives (about
+    the simulator; only the task's cost is computed (not the other metrics). Genesis on ``gs.cpu`` runs one scene at a time, so a call costs ``N`` primitives (about
     1-2 s each at the cpu preset), and a horizon beyond 1 would need a scene per candidate:
     ``max_horizon = 1``, which :class:`~deformnet_rl.planners.oracle.SimOraclePolicy` checks.
 
@@ -374,7 +385,7 @@ class SimulatorStepModel(torch.nn.Module):
         if not np.isfinite(flat).all():
             raise ValueError("SimulatorStepModel: action: non-finite entries (NaN/inf)")
         base = env.sim.get_state()
-        current = env._metrics(env.sim.particle_positions())["cost"]
+        current = env._cost(env.sim.particle_positions())
         costs = np.empty(len(flat))
         try:
             for i, a in enumerate(np.clip(flat, -1.0, 1.0)):
@@ -383,7 +394,7 @@ class SimulatorStepModel(torch.nn.Module):
                 self.calls += 1
                 particles = env.sim.particle_positions()
                 stable = env._is_stable(particles, env.sim.particle_velocities())
-                costs[i] = env._metrics(particles)["cost"] if stable else current
+                costs[i] = env._cost(particles) if stable else current
         finally:
             env.sim.set_state(base)  # tools included: they were parked there
         reward = -torch.as_tensor(costs, dtype=torch.float32).reshape(*action.shape[:-1], 1)
