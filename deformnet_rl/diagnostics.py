@@ -35,6 +35,7 @@ __all__ = [
     "nerf_diagnostics",
     "encoder_diagnostics",
     "dynamics_diagnostics",
+    "one_step_error_norm",
     "reward_diagnostics",
     "pairwise_chamfer",
     "pairwise_soft_iou",
@@ -198,6 +199,30 @@ def dynamics_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.T
         ratios.append(model / max(copy, 1e-12))
     out["rssm_over_copy"] = float(np.mean(ratios))
     return out
+
+
+def one_step_error_norm(dynamics: dict[str, float], embedding_dim: int) -> float:
+    """The root-mean-square length of the model's one-step embedding error, ``sqrt(E * rssm_error_k1)``.
+
+    ``dynamics`` is :func:`dynamics_diagnostics`'s output (or a diagnostics round's ``rssm/`` entries without
+    the prefix) and ``embedding_dim`` the size ``E`` of the embedding the model predicts. The distance of a
+    predicted embedding to a goal's is off by at most the length of its error (the triangle inequality), so a
+    predicted gain in embedding distance smaller than this is within the model's typical error on held-out
+    data: ``planning.stop_margin=auto`` stops there (:class:`~deformnet_rl.planners.DeformNetMPCPolicy`).
+
+    Raises:
+        ValueError: no finite, non-negative ``rssm_error_k1``, or ``embedding_dim`` not a positive int.
+    """
+    if isinstance(embedding_dim, bool) or not isinstance(embedding_dim, int) or embedding_dim < 1:
+        raise ValueError(f"one_step_error_norm: embedding_dim: expected a positive int, got {embedding_dim!r}")
+    error = dynamics.get("rssm_error_k1")
+    if error is None:
+        raise ValueError("one_step_error_norm: no 'rssm_error_k1' (the one-step error of dynamics_diagnostics) in "
+                         f"{sorted(dynamics)}")
+    error = float(error)
+    if not np.isfinite(error) or error < 0:
+        raise ValueError(f"one_step_error_norm: rssm_error_k1 is {error!r}; expected a finite mean squared error")
+    return float(np.sqrt(embedding_dim * error))
 
 
 @torch.no_grad()

@@ -9,7 +9,9 @@ It prints, for the method (default the file's first), the mean final cost over t
 gate and with it, the fraction of the No-op cost removed with its paired 95% bootstrap interval, the mean
 number of steps kept, and how often the sign of the predicted gain matched the true change of the cost
 (the gate's own rung: ~0.5 is a coin). A replay equals the gated run: the policy acts the same until it
-stops. Choose a margin on train goals, then score it on test goals.
+stops. Choose a margin on train goals, then score it on test goals. ``--margin auto`` replays
+``planning.stop_margin=auto``: the model's one-step error norm, which the evaluation records under the method's
+``"gate"`` entry.
 """
 from __future__ import annotations
 
@@ -25,7 +27,9 @@ from deformnet_rl.scoring import cost_of, cost_reduction, cost_source, gate_repl
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("files", nargs="+", type=Path, help="metrics.json files evaluated with stop_margin=-inf")
-    parser.add_argument("--margin", type=float, default=0.0, help="stop when the predicted gain is <= this")
+    parser.add_argument("--margin", default="0",
+                        help="stop when the predicted gain is <= this; 'auto': the model's one-step error norm "
+                             "that the evaluation recorded (planning.stop_margin=auto)")
     parser.add_argument("--check", action="store_true",
                         help="replay planning.stop_check too: also stop when the other head's gain is <= 0 "
                              "(evaluated with planning.stop_check=true)")
@@ -42,8 +46,18 @@ def main() -> None:
             raise SystemExit(f"{path}: {method!r} has no 'reduction' entry naming its cost metric")
         metrics = [cost_source(name)]
         episodes = entry["episodes"]
+        if args.margin == "auto":
+            margin = (entry.get("gate") or {}).get("one_step_error_norm")
+            if margin is None:
+                raise SystemExit(f"{path}: --margin auto: {method!r} records no one_step_error_norm (evaluated "
+                                 "before it was recorded, or without diagnostics); give the margin as a number")
+        else:
+            try:
+                margin = float(args.margin)
+            except ValueError:
+                raise SystemExit(f"--margin: expected a number or 'auto', got {args.margin!r}") from None
         try:
-            replay = gate_replay(episodes, metrics, args.margin, check=args.check)
+            replay = gate_replay(episodes, metrics, margin, check=args.check)
         except ValueError as err:
             raise SystemExit(f"{path}: {err}") from None
         noop = {"costs": [cost_of(ep, metrics)[1] for ep in methods["No-op"]["episodes"]]}
@@ -51,7 +65,7 @@ def main() -> None:
         noop_mean = float(np.mean(noop["costs"]))
         print(f"{path} ({method}, cost {name}, {len(episodes)} episodes)")
         for label, costs, steps in (("ungated", ungated["costs"], ungated["steps"]),
-                                    (f"gate {args.margin:g}" + (" +check" if args.check else ""), replay["costs"],
+                                    (f"gate {margin:.3g}" + (" +check" if args.check else ""), replay["costs"],
                                      replay["steps"])):
             r = cost_reduction(costs, noop["costs"])
             print(f"  {label:>16}: cost / No-op {np.mean(costs) / noop_mean:.2f}, removed {r['mean']:+.2f} "

@@ -12,6 +12,7 @@ from deformnet_rl.diagnostics import (
     dynamics_diagnostics,
     encoder_diagnostics,
     nerf_diagnostics,
+    one_step_error_norm,
     pairwise_chamfer,
     pairwise_soft_iou,
     reward_diagnostics,
@@ -313,6 +314,21 @@ def test_diagnostics_measure_each_rung_against_its_baseline():
         dynamics_diagnostics(wm, torch.randn(3, 4, 6), torch.rand(3, 2, 2))
     rew = reward_diagnostics(wm, torch.randn(3, 4, 6), torch.rand(3, 3, 2), torch.randn(2, 6), np.random.rand(3, 3, 2))
     assert -1 <= rew["reward_spearman"] <= 1 and rew["pairs"] == 18
+    # the one-step error's length: sqrt(E * mean squared error per entry) = the RMS norm of the error vectors
+    embeddings, actions = torch.randn(5, 3, 6), torch.rand(5, 2, 2)
+    torch.manual_seed(3)  # the same prior draws in both rollouts
+    dyn = dynamics_diagnostics(wm, embeddings, actions)
+    wm.eval()
+    torch.manual_seed(3)
+    with torch.no_grad():
+        error = wm.open_loop(embeddings[:, 0], actions)[:, 0] - embeddings[:, 1]
+    assert one_step_error_norm(dyn, 6) == pytest.approx(float(error.pow(2).sum(-1).mean().sqrt()), rel=1e-5)
+    with pytest.raises(ValueError, match="no 'rssm_error_k1'"):
+        one_step_error_norm({"rssm_error_k2": 1.0}, 6)
+    with pytest.raises(ValueError, match="rssm_error_k1 is nan"):
+        one_step_error_norm({"rssm_error_k1": float("nan")}, 6)
+    with pytest.raises(ValueError, match="embedding_dim: expected a positive int, got 0"):
+        one_step_error_norm(dyn, 0)
     with pytest.raises(ValueError, match="true_costs"):
         reward_diagnostics(wm, torch.randn(3, 4, 6), torch.rand(3, 3, 2), torch.randn(2, 6), np.zeros((3, 3, 3)))
 

@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -14,6 +15,7 @@ from torchrl.envs import Transform
 from deformnet_recipes.deformnet import deformnet
 from deformnet_rl.checkpoint import load_checkpoint
 
+ROOT = Path(__file__).resolve().parents[1]
 TINY = [
     "task=synthetic_poke",
     "logger.backend=csv",
@@ -184,8 +186,25 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     assert (tmp_path / "evaluate" / "metrics.json").read_text() == first
     assert "planning.seed=5" in (tmp_path / "evaluate_2" / "overrides.yaml").read_text()
     # the gate open (-inf): the model's gain logged at every step, none stopped
-    (logged,) = json.loads((tmp_path / "evaluate_2" / "metrics.json").read_text())["methods"]["DeformNet"]["episodes"]
+    opened = json.loads((tmp_path / "evaluate_2" / "metrics.json").read_text())["methods"]["DeformNet"]
+    (logged,) = opened["episodes"]
     assert len(logged["predicted_gain"]) == logged["steps"] >= 1 and logged["stopped"] is False
+    # the gate's entry: its margin, and the model's one-step error norm of the last diagnostics round
+    # (what planning.stop_margin=auto resolves to): sqrt(E * rssm_error_k1), E = the 16-d deformation latent
+    norm = (16 * rounds[-1]["rssm/rssm_error_k1"]) ** 0.5
+    assert opened["gate"]["stop_margin"] == float("-inf") and opened["gate"]["stop_check"] is False
+    assert opened["gate"]["one_step_error_norm"] == pytest.approx(norm)
+    assert payload["methods"]["DeformNet"]["gate"]["stop_margin"] == 0.0  # the run's own evaluation: the default
+    evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episodes=2", "planning.stop_margin=auto",
+                                                          "evaluation.compare_random=false"])
+    auto = json.loads((tmp_path / "evaluate_3" / "metrics.json").read_text())["methods"]["DeformNet"]
+    assert auto["gate"]["stop_margin"] == pytest.approx(norm)
+    for episode in auto["episodes"]:  # it stops exactly where the gain is within the model's error
+        assert [g <= norm for g in episode["predicted_gain"]] == [False] * episode["steps"] + [True] * episode["stopped"]
+    replay = subprocess.run([sys.executable, "scripts/stop_gate.py", str(tmp_path / "evaluate_2" / "metrics.json"),
+                             "--margin", "auto"], capture_output=True, text=True, cwd=ROOT)
+    assert replay.returncode == 0, replay.stderr
+    assert f"gate {norm:.3g}:" in replay.stdout
     assert (tmp_path / "evaluate_2" / "metrics.md").exists()
     with pytest.raises(ValueError, match="unknown config key 'evaluation.episods'"):
         evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episods=1"])

@@ -181,3 +181,26 @@ def test_stop_check_is_a_checked_bool_off_by_default_and_needs_the_gate():
     # checked before anything is built (the encoder, model and env are never touched)
     with pytest.raises(ValueError, match="planning.stop_check=true: the check is part of the stop gate"):
         make_policy(cfg, None, None, None)
+
+
+def test_stop_margin_auto_reads_the_last_rounds_one_step_error_and_is_checked():
+    from types import SimpleNamespace
+
+    from deformnet_recipes.deformnet.deformnet_utils import resolve_stop_margin
+
+    cfg = _compose(["planning.stop_margin=auto"])
+    validate_config(cfg)
+    model = SimpleNamespace(embedding_dim=16)
+    rungs = [{"rssm/rssm_error_k1": 0.25}, {"nerf/psnr": 10.0}, {"rssm/rssm_error_k1": 0.04}]
+    # the last round that measured it: sqrt(16 * 0.04)
+    assert resolve_stop_margin(cfg, model, rungs) == pytest.approx(0.8)
+    with pytest.raises(ValueError, match="stop_margin=auto needs the held-out one-step error.*diagnostics"):
+        resolve_stop_margin(cfg, model, [{"nerf/psnr": 10.0}])
+    with pytest.raises(ValueError, match="stop_margin=auto is the one-step error.*objective=sum"):
+        validate_config(_compose(["planning.stop_margin=auto", "planning.objective=sum"]))
+    with pytest.raises(ValueError, match="stop_margin=auto .*needs diagnostics.enabled=true"):
+        validate_config(_compose(["planning.stop_margin=auto", "diagnostics.enabled=false"]))
+    with pytest.raises(ValueError, match="planning.stop_margin: expected a number, null or auto, got 'often'"):
+        validate_config(_compose(["planning.stop_margin=often"]))
+    assert resolve_stop_margin(_compose(["planning.stop_margin=0.5"]), model) == 0.5
+    assert resolve_stop_margin(_compose(["planning.stop_margin=null"]), model) is None

@@ -115,7 +115,9 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
         action_key (NestedKey, optional): defaults to ``"action"``.
         stop_margin (float, optional): write ``stop`` when the predicted gain is ``<=`` this (same unit as
             the objective: embedding distance or reward). ``None`` (default): no gain, no ``stop``;
-            ``-inf``: the gain is written and ``stop`` is never set (to study the gate offline).
+            ``-inf``: the gain is written and ``stop`` is never set (to study the gate offline). A margin
+            at the model's own error: :func:`deformnet_rl.diagnostics.one_step_error_norm` of held-out
+            trajectories (the recipe's ``planning.stop_margin=auto``).
         gain_particles (int, optional): prior samples averaged in the gain. Defaults to ``16``.
         gain_start (str, optional): the gain's reference at an episode start for the embedding distance:
             ``"encoder"`` (default; ``e_t``) or ``"decoded"`` (the head on the initial posterior; for models

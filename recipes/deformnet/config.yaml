@@ -132,7 +132,9 @@ planning:
   imagine_mode: sample       # sample: prior samples as in training | mode: most likely prior state
   # the stop gate (DeformNetMPCPolicy): an evaluation episode ends before a step whose action the model predicts
   # brings the state no closer to the goal than this (objective's unit). null: off; -inf: gain logged, never stops.
-  # 0 (stop when no gain is expected) was chosen on the train goals: lower or equal cost on 7 of 8 models (README)
+  # 0 (stop when no gain is expected) was chosen on the train goals: lower or equal cost on 7 of 8 models (README).
+  # auto: the length of the model's one-step embedding error on the diagnostics' held-out trajectories (act only on a
+  # gain larger than the model's typical error; needs objective=embedding_distance and diagnostics.enabled)
   stop_margin: 0.0
   # with the gate on, also ask the other head (the reward head when planning with the embedding distance, and the
   # reverse) about the chosen action, and stop when either expects no gain

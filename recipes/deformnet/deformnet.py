@@ -382,7 +382,8 @@ def main(cfg: DictConfig) -> dict:
         factory = primer = None
         if policy is not None:
             weights = [{k: v.detach().clone() for k, v in m.state_dict().items()} for m in (encoder, world_model)]
-            factory = functools.partial(make_worker_policy, cfg, env.action_spec.clone(), *weights)
+            factory = functools.partial(make_worker_policy, cfg, env.action_spec.clone(), *weights,
+                                        stop_margin=getattr(policy, "stop_margin", None))
             primer = policy.make_tensordict_primer() if hasattr(policy, "make_tensordict_primer") else None
         env_fn = functools.partial(make_worker_env, cfg, primer)
         return cfg.collect.workers, env_fn, factory, cfg.seed + 1_000_003 * (1 + progress["collected"]), cfg
@@ -412,12 +413,12 @@ def main(cfg: DictConfig) -> dict:
         goal_costs = {split: true_costs(env, heldout, goals[split]) for split in goals}
         mark("diagnostics", t0)
 
-    def closed_loop(split: str):
+    def closed_loop(split: str, rung: dict):
         nonlocal test_env
         if split == "test" and test_env is None:
             test_env = make_env(cfg, goal_split=cfg.evaluation.goal_split, seed=cfg.seed + 1000)
         run_env = env if split == "train" else test_env
-        policy = make_policy(cfg, encoder.eval(), world_model.eval(), run_env)
+        policy = make_policy(cfg, encoder.eval(), world_model.eval(), run_env, rungs=[*rungs_history, rung])
         rows, _ = evaluate_policy(run_env, policy, cfg.diagnostics.planner_episodes, max_steps,
                                   seed=cfg.seed + 2000, desc=f"diagnostics ({split} goals)")
         final = float(np.mean([cost_of(r, cfg.task.metrics)[1] for r in rows]))
@@ -429,7 +430,7 @@ def main(cfg: DictConfig) -> dict:
         if round_ > 0 and progress["collected"] < target_collected:
             t0 = time.perf_counter()
             if main_rank:
-                policy = make_policy(cfg, encoder.eval(), world_model.eval(), env)
+                policy = make_policy(cfg, encoder.eval(), world_model.eval(), env, rungs=rungs_history)
                 stateful = hasattr(policy, "make_tensordict_primer")  # the RSSM's latent rides in the env
                 mpc_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if stateful else env
                 try:
@@ -532,7 +533,8 @@ def main(cfg: DictConfig) -> dict:
         test_env = make_env(cfg, goal_split=cfg.evaluation.goal_split, seed=cfg.seed + 1000)
     encoder.eval(), renderer.eval(), world_model.eval()
     label = method_label(cfg)
-    results, table = compare_methods(cfg, test_env, encoder, world_model, label, strips_dir=out, logger=logger)
+    results, table = compare_methods(cfg, test_env, encoder, world_model, label, strips_dir=out, logger=logger,
+                                     rungs=rungs_history)
     mark("evaluate", t0, accumulate=False)
     write_results(out, results, table, {"seconds": timings, "peak_rss_mb": peak_rss_mb},
                   diagnostics=rungs_history if cfg.diagnostics.enabled else None)

@@ -21,6 +21,7 @@ from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv
 from torchrl.envs.gym_like import BaseInfoDictReader
 from torchrl.modules import CEMPlanner, MPPIPlanner
 
+from deformnet_rl.diagnostics import one_step_error_norm
 from deformnet_rl.latent_dynamics import (
     LatentDynamicsEnsemble,
     LatentDynamicsEnv,
@@ -47,6 +48,7 @@ __all__ = [
     "make_losses",
     "make_planner",
     "make_policy",
+    "resolve_stop_margin",
     "make_replay_buffer",
     "make_logger",
     "refresh_embeddings",
@@ -180,6 +182,15 @@ def validate_config(cfg: DictConfig) -> None:
     if not isinstance(timeout, (int, float)) or isinstance(timeout, bool) or not timeout > 0:
         raise ValueError(f"distributed.timeout_s: expected a positive number of seconds, got {timeout!r}")
     planner_seed(cfg)  # a bad planning.seed stops here, before any collection
+    margin = cfg.planning.stop_margin
+    if margin == "auto":
+        if cfg.planning.objective != "embedding_distance":
+            resolve_stop_margin(cfg, None)  # its error names the objective
+        if not cfg.diagnostics.enabled:
+            raise ValueError("planning.stop_margin=auto reads the one-step error that the diagnostics measure after "
+                             "each round; it needs diagnostics.enabled=true (or give a number, e.g. 0)")
+    elif margin is not None:
+        resolve_stop_margin(cfg, None)  # a non-number stops here
     init_std = cfg.planning.init_std
     if not isinstance(init_std, (int, float)) or isinstance(init_std, bool) or not init_std > 0:
         raise ValueError(f"planning.init_std: expected a positive fraction of the action half-range, got {init_std!r}")
@@ -463,8 +474,48 @@ def planner_seed(cfg: DictConfig) -> int:
     return seed
 
 
-def make_policy(cfg: DictConfig, encoder, world_model, env):
-    """The MPC policy for the configured planner, or ``None`` (random actions) for ``planner=random``."""
+def resolve_stop_margin(cfg: DictConfig, world_model, rungs: list[dict] | None = None) -> float | None:
+    """``planning.stop_margin`` as the float the gate compares with (``None``: no gate).
+
+    ``auto`` is the length of the model's one-step embedding error on the held-out random trajectories of the
+    diagnostics (:func:`deformnet_rl.diagnostics.one_step_error_norm`, from the last round in ``rungs`` that
+    measured it): the gate acts only on a predicted gain larger than the model's typical error. It is the
+    embedding distance's unit, so it needs ``planning.objective=embedding_distance``.
+
+    Raises:
+        ValueError: ``auto`` with another objective or without a diagnostics round; a value that is not a
+            number, ``null`` or ``auto``.
+    """
+    margin = cfg.planning.stop_margin
+    if margin is None:
+        return None
+    if margin == "auto":
+        if cfg.planning.objective != "embedding_distance":
+            raise ValueError(f"planning.stop_margin=auto is the one-step error of the predicted embedding, the unit of "
+                             f"planning.objective=embedding_distance; with objective={cfg.planning.objective} give a "
+                             "number (e.g. 0)")
+        measured = [r for r in (rungs or []) if "rssm/rssm_error_k1" in r]
+        if not measured:
+            raise ValueError("planning.stop_margin=auto needs the held-out one-step error that the diagnostics measure "
+                             "after each round (diagnostics.enabled=true); this run or checkpoint has no diagnostics "
+                             "round yet: give a number (e.g. 0)")
+        return one_step_error_norm({"rssm_error_k1": measured[-1]["rssm/rssm_error_k1"]}, world_model.embedding_dim)
+    if isinstance(margin, bool):
+        raise ValueError(f"planning.stop_margin: expected a number, null or auto, got {margin!r}")
+    try:
+        value = float(margin)
+    except (TypeError, ValueError):
+        raise ValueError(f"planning.stop_margin: expected a number, null or auto, got {margin!r}") from None
+    if value != value:
+        raise ValueError("planning.stop_margin: expected a number, null or auto, got nan")
+    return value
+
+
+def make_policy(cfg: DictConfig, encoder, world_model, env, *, rungs: list[dict] | None = None):
+    """The MPC policy for the configured planner, or ``None`` (random actions) for ``planner=random``.
+
+    ``rungs``: the diagnostics rounds of the run (``planning.stop_margin=auto`` reads the last one's one-step
+    error; :func:`resolve_stop_margin`)."""
     if cfg.planning.stop_check and cfg.planning.stop_margin is None and cfg.planner not in ("random", "sim_oracle"):
         raise ValueError("planning.stop_check=true: the check is part of the stop gate, which planning.stop_margin=null "
                          "turns off; set planning.stop_margin (e.g. 0) or planning.stop_check=false")
@@ -474,15 +525,14 @@ def make_policy(cfg: DictConfig, encoder, world_model, env):
     if planner is None:
         return None
     encoder_module = encoder.as_tensordict_module()
-    stop_margin = cfg.planning.stop_margin
     if isinstance(world_model, LatentDynamicsEnsemble):
-        if stop_margin is not None:
-            raise ValueError(f"planning.stop_margin={stop_margin}: the stop gate reads the RSSM's posterior and has no "
+        if cfg.planning.stop_margin is not None:
+            raise ValueError(f"planning.stop_margin={cfg.planning.stop_margin}: the stop gate reads the RSSM's posterior and has no "
                              f"version for dynamics.model={cfg.dynamics.model}; add planning.stop_margin=null (as "
                              "method=nerf_dy does)")
         return LatentMPCPolicy(encoder_module, planner)
     return DeformNetMPCPolicy(encoder_module, world_model, planner,
-                              stop_margin=None if stop_margin is None else float(stop_margin),
+                              stop_margin=resolve_stop_margin(cfg, world_model, rungs),
                               gain_start="decoded" if cfg.dynamics.decode_initial else "encoder",
                               stop_check=cfg.planning.stop_check)
 
@@ -494,9 +544,14 @@ class _ActionSpecOnly:
         self.action_spec = action_spec
 
 
-def make_worker_policy(cfg: DictConfig, action_spec, encoder_state: dict, world_model_state: dict):
+def make_worker_policy(cfg: DictConfig, action_spec, encoder_state: dict, world_model_state: dict, *,
+                       stop_margin: float | None = None):
     """``policy_factory`` of a collector worker (``collect.workers > 1``): the MPC policy rebuilt in the
-    worker from the current weights (the planners hold ``torch.Generator`` objects, which do not pickle)."""
+    worker from the current weights (the planners hold ``torch.Generator`` objects, which do not pickle).
+    ``stop_margin``: the gate's margin as the main process resolved it (``planning.stop_margin=auto`` reads
+    the diagnostics, which the workers do not have)."""
+    if stop_margin is not None:
+        cfg = OmegaConf.merge(cfg, {"planning": {"stop_margin": float(stop_margin)}})
     env = _ActionSpecOnly(action_spec)
     encoder, _ = make_representation(cfg, env)
     encoder.load_state_dict(encoder_state)

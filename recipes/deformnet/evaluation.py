@@ -14,6 +14,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_policy,
     method_label,
 )
+from deformnet_rl.diagnostics import one_step_error_norm
 from deformnet_rl.scoring import cost_of, cost_reduction, results_table, step_ratios, step_table, summarise
 
 __all__ = ["check_same_start_states", "compare_methods", "compare_policies", "evaluate_checkpoint", "evaluate_policy", "noop_episodes",
@@ -128,11 +129,24 @@ def check_same_start_states(results: dict, *, atol: float = 1e-6) -> None:
                     )
 
 
-def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: Path | None = None, logger=None):
+def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: Path | None = None, logger=None,
+                    rungs: list[dict] | None = None):
     """Evaluate the configured planner over ``encoder`` and ``world_model`` (as ``label``) with
-    :func:`compare_policies`."""
-    return compare_policies(cfg, env, {label: make_policy(cfg, encoder, world_model, env)}, strips_dir=strips_dir,
-                            logger=logger)
+    :func:`compare_policies`. ``rungs``: the run's diagnostics rounds (``planning.stop_margin=auto``).
+
+    A gated policy's entry also holds ``"gate"``: the margin it stopped at (``stop_margin``), ``stop_check``,
+    and the model's ``one_step_error_norm`` when the rungs measured it (what ``auto`` resolves to, so
+    ``scripts/stop_gate.py --margin auto`` can replay it on an evaluation run with ``stop_margin=-inf``)."""
+    policy = make_policy(cfg, encoder, world_model, env, rungs=rungs)
+    results, table = compare_policies(cfg, env, {label: policy}, strips_dir=strips_dir, logger=logger)
+    if getattr(policy, "stop_margin", None) is not None:
+        measured = [r for r in (rungs or []) if "rssm/rssm_error_k1" in r]
+        results[label]["gate"] = {
+            "stop_margin": policy.stop_margin, "stop_check": policy.stop_check,
+            "one_step_error_norm": (one_step_error_norm({"rssm_error_k1": measured[-1]["rssm/rssm_error_k1"]},
+                                                        world_model.embedding_dim) if measured else None),
+        }
+    return results, table
 
 
 def compare_policies(cfg, env, policies: dict, *, strips_dir: Path | None = None, logger=None):
@@ -306,7 +320,8 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
     out = _free_evaluation_dir(Path(checkpoint).parent)
     out.mkdir(parents=True)
     (out / "overrides.yaml").write_text(yaml.safe_dump({"checkpoint": str(checkpoint), "overrides": list(overrides)}))
-    results, table = compare_methods(cfg, env, encoder, world_model, method_label(cfg), strips_dir=out)
+    results, table = compare_methods(cfg, env, encoder, world_model, method_label(cfg), strips_dir=out,
+                                     rungs=state.get("diagnostics"))
     write_results(out, results, table, {})
     print(table)
     print(f"results: {out}")

@@ -81,7 +81,9 @@ def measure_rungs(cfg, encoder, renderer, world_model, heldout: TensorDict, goal
 
     Args:
         goals: ``{"train": goal_set(...), "test": goal_set(...)}``; costs: the same keys, :func:`true_costs`.
-        closed_loop: optional callable ``split -> (mean final cost, mean No-op cost)`` of the MPC policy.
+        closed_loop: optional callable ``(split, rung) -> (mean final cost, mean No-op cost)`` of the MPC
+            policy; ``rung`` holds this round's figures measured before it (``planning.stop_margin=auto``
+            reads its one-step error).
     """
     if heldout.batch_size.numel() == 0:
         raise ValueError("diagnostics: the held-out set is empty")
@@ -107,7 +109,7 @@ def measure_rungs(cfg, encoder, renderer, world_model, heldout: TensorDict, goal
         out[f"reward/spearman_within_goal_{split}"] = rew["reward_spearman_within_goal"]
     if closed_loop is not None:
         for split in goals:
-            cost, noop = closed_loop(split)
+            cost, noop = closed_loop(split, out)
             out[f"planner/cost_{split}"], out[f"planner/noop_cost_{split}"] = cost, noop
     return out
 
