@@ -27,6 +27,7 @@ __all__ = [
     "gate_replay",
     "cost_reduction",
     "cost_source",
+    "cost_trace",
     "results_table",
     "step_ratios",
     "step_table",
@@ -396,13 +397,13 @@ def cost_by_step(episodes: Sequence[Mapping], metrics: Sequence[str], steps: int
     name = cost_metric_name(metrics)
     out = np.empty((len(episodes), steps + 1), dtype=np.float64)
     for i, ep in enumerate(episodes):
-        values = _cost_trace(ep, name, f"episodes[{i}]")[: steps + 1]
+        values = cost_trace(ep, name, f"episodes[{i}]")[: steps + 1]
         out[i, : values.size] = values
         out[i, values.size:] = values[-1]
     return out.mean(axis=0)
 
 
-def _cost_trace(episode_row: Mapping, cost_name: str, where: str) -> np.ndarray:
+def cost_trace(episode_row: Mapping, cost_name: str, where: str) -> np.ndarray:
     """The row's ``per_step`` trace of the cost ``cost_name`` (``1 - soft_iou`` turned into a cost)."""
     source = cost_source(cost_name)
     trace = (episode_row.get("per_step") or {}).get(source)
@@ -448,7 +449,7 @@ def gate_replay(episodes: Sequence[Mapping], metrics: Sequence[str], margin: flo
         if gains is None:
             raise ValueError(f"episodes[{i}]: needs 'predicted_gain' and a 'per_step' trace of "
                              f"{cost_source(name)!r}; evaluate with planning.stop_margin=-inf to log the gain")
-        cost = _cost_trace(ep, name, f"episodes[{i}]")
+        cost = cost_trace(ep, name, f"episodes[{i}]")
         stops = [g <= margin for g in gains]
         if check:
             checks = ep.get("predicted_gain_check")

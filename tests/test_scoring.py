@@ -241,3 +241,42 @@ def test_gate_replay_stops_at_the_first_decision_without_gain_and_scores_siou_as
     assert out["costs"] == pytest.approx([0.5, 0.7]) and out["steps"] == [1, 0]
     with pytest.raises(ValueError, match=r"episodes\[1\]: check=True needs 'predicted_gain_check'"):
         gate_replay([rows[0], {**rows[1], "predicted_gain_check": []}], ["soft_iou"], 0.0, check=True)
+
+
+def test_gate_calibration_plots_every_decision_and_names_a_file_without_gains(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root / "scripts"))
+    try:
+        from gate_calibration import decisions
+    finally:
+        sys.path.pop(0)
+    entry = {"episodes": [{"per_step": {"chamfer_distance": [2.0, 1.0, 1.5]}, "predicted_gain": [3.0, 0.5]},
+                          {"per_step": {"chamfer_distance": [4.0]}, "predicted_gain": [-1.0], "stopped": True}],
+             "reduction": {"cost_metric": "chamfer_distance"}, "gate": {"one_step_error_norm": 1.2}}
+    gain, removed, first = decisions(entry, ["chamfer_distance"])
+    # executed decisions only; removed as a fraction of the episode's start cost
+    assert gain.tolist() == [3.0, 0.5] and removed == pytest.approx([0.5, -0.25]) and first.tolist() == [True, False]
+    good = tmp_path / "run" / "evaluate" / "metrics.json"
+    good.parent.mkdir(parents=True)
+    good.write_text(json.dumps({"methods": {"DeformNet": entry, "No-op": {"episodes": []}}}))
+    out = tmp_path / "fig.png"
+    run = subprocess.run([sys.executable, "scripts/gate_calibration.py", str(good), "--out", str(out)],
+                         capture_output=True, text=True, cwd=root)
+    assert run.returncode == 0, run.stderr
+    assert out.stat().st_size > 5_000
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"methods": {"DeformNet": {**entry, "episodes": [{"per_step": {}}]}}}))
+    run = subprocess.run([sys.executable, "scripts/gate_calibration.py", str(bad), "--out", str(out)],
+                         capture_output=True, text=True, cwd=root)
+    assert run.returncode != 0 and "no 'predicted_gain'; evaluate with planning.stop_margin=-inf" in run.stderr
+    # stop_gate.py --margin auto needs the recorded norm, and says so
+    del entry["gate"]
+    bad.write_text(json.dumps({"methods": {"DeformNet": entry, "No-op": {"episodes": entry["episodes"]}}}))
+    run = subprocess.run([sys.executable, "scripts/stop_gate.py", str(bad), "--margin", "auto"],
+                         capture_output=True, text=True, cwd=root)
+    assert run.returncode != 0 and "records no one_step_error_norm" in run.stderr
