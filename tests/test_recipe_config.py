@@ -157,6 +157,10 @@ def test_the_stop_gate_is_on_by_default_and_off_for_checkpoints_written_before_i
     assert checkpoint_config({"config": cfg}).planning.stop_margin is None
     with initialize_config_module(config_module="deformnet_recipes.nerf_dy", version_base="1.3"):
         assert compose(config_name="nerf_dy").planning.stop_margin is None
+        # with the long preset too (its gate and check are DeformNet's): the policy builds without the gate
+        long = compose(config_name="nerf_dy", overrides=["preset=cpu_long", "task=pinch"])
+    assert long.planning.stop_margin is None and long.planning.stop_check is False
+    validate_config(long)
 
 
 def test_decode_initial_is_a_checked_bool_and_false_for_checkpoints_written_before_it():
@@ -173,7 +177,7 @@ def test_stop_check_is_a_checked_bool_off_by_default_and_needs_the_gate():
 
     assert _compose([]).planning.stop_check is False
     long = _compose(["preset=cpu_long"])  # the long preset asks both heads (README, "Asking the other head too")
-    assert long.planning.stop_check is True and long.planning.stop_margin == 0.0
+    assert long.planning.stop_check is True and long.planning.stop_margin == "auto"
     validate_config(long)
     with pytest.raises(ValueError, match="planning.stop_check: expected true or false, got 'maybe'"):
         validate_config(_compose(["planning.stop_check=maybe"]))

@@ -13,6 +13,7 @@ dynamics:
     members: 1             # NeRF-dy's single MLP; members=5 is the ensemble measured in the README
 planning:
   stop_margin: null        # the stop gate reads the RSSM's posterior (DeformNet's); NeRF-dy plans every step, as published
+  stop_check: false        # part of that gate (preset=cpu_long turns it on for DeformNet)
 
 hydra:
   searchpath:
