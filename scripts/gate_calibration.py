@@ -43,6 +43,7 @@ def main() -> None:
     parser.add_argument("files", nargs="+", type=Path, help="metrics.json files evaluated with stop_margin=-inf")
     parser.add_argument("--labels", nargs="*", default=None, help="one panel title per file (default: its folder)")
     parser.add_argument("--method", default=None, help="the method to plot (default: each file's first)")
+    parser.add_argument("--cols", type=int, default=4, help="panels per row")
     parser.add_argument("--out", type=Path, default=Path("gate_calibration.png"))
     args = parser.parse_args()
     if args.labels and len(args.labels) != len(args.files):
@@ -52,7 +53,9 @@ def main() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cols = min(len(args.files), 4)
+    if args.cols < 1:
+        raise SystemExit(f"--cols: expected a positive number of panels per row, got {args.cols}")
+    cols = min(len(args.files), args.cols)
     rows = -(-len(args.files) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False)
     for ax in axes.flat[len(args.files):]:
