@@ -199,6 +199,8 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
                                                           "evaluation.compare_random=false"])
     auto = json.loads((tmp_path / "evaluate_3" / "metrics.json").read_text())["methods"]["DeformNet"]
     assert auto["gate"]["stop_margin"] == pytest.approx(norm)
+    assert (f"DeformNet's stop gate: margin {norm:.3g} (auto: the model's one-step error norm)"
+            in (tmp_path / "evaluate_3" / "metrics.md").read_text())
     for episode in auto["episodes"]:  # it stops exactly where the gain is within the model's error
         assert [g <= norm for g in episode["predicted_gain"]] == [False] * episode["steps"] + [True] * episode["stopped"]
     replay = subprocess.run([sys.executable, "scripts/stop_gate.py", str(tmp_path / "evaluate_2" / "metrics.json"),

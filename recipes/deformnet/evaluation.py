@@ -141,11 +141,16 @@ def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: P
     results, table = compare_policies(cfg, env, {label: policy}, strips_dir=strips_dir, logger=logger)
     if getattr(policy, "stop_margin", None) is not None:
         measured = [r for r in (rungs or []) if "rssm/rssm_error_k1" in r]
-        results[label]["gate"] = {
+        gate = results[label]["gate"] = {
             "stop_margin": policy.stop_margin, "stop_check": policy.stop_check,
             "one_step_error_norm": (one_step_error_norm({"rssm_error_k1": measured[-1]["rssm/rssm_error_k1"]},
                                                         world_model.embedding_dim) if measured else None),
         }
+        source = " (auto: the model's one-step error norm)" if cfg.planning.stop_margin == "auto" else ""
+        table += (f"\n\n{label}'s stop gate: margin {gate['stop_margin']:.3g}{source}"
+                  + (", and the other head must expect a gain too (stop_check)" if gate["stop_check"] else "")
+                  + (f"; one-step error norm {gate['one_step_error_norm']:.3g}"
+                     if gate["one_step_error_norm"] is not None and not source else ""))
     return results, table
 
 
