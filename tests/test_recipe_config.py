@@ -177,7 +177,7 @@ def test_stop_check_is_a_checked_bool_off_by_default_and_needs_the_gate():
 
     assert _compose([]).planning.stop_check is False
     long = _compose(["preset=cpu_long"])  # the long preset asks both heads (README, "Asking the other head too")
-    assert long.planning.stop_check is True and long.planning.stop_margin == "auto"
+    assert long.planning.stop_check is True and long.planning.stop_margin == 0.0
     validate_config(long)
     with pytest.raises(ValueError, match="planning.stop_check: expected true or false, got 'maybe'"):
         validate_config(_compose(["planning.stop_check=maybe"]))

@@ -27,10 +27,9 @@ planning:
   # "Asking the other head too"); on the test goals it pulls Pile and Push toward No-op and stops Transport's
   # good first pushes
   stop_check: true
-  # and only on a gain larger than the model's one-step error norm on held-out trajectories (auto): decided by a rule
-  # fixed before measuring (train goals, five models: mean not higher, no model higher by > 0.05): mean 0.93x -> 0.89x
-  # the No-op cost, Pile, Push and Transport 1.07-1.10x -> 1.00-1.03x, Pinch level (README, "The margin at the
-  # model's own error"); SyntheticPoke's train goals rejected it (0.29x -> 0.53x), so its task keeps margin 0
-  stop_margin: auto
+  # stop_margin stays 0 (the default): margin=auto (act only on a gain above the model's one-step error norm) passed a
+  # rule fixed beforehand on five models' train goals, then two more models' train goals contradicted it (Pinch
+  # 0.75x -> 0.84x, Poke 0.83x -> 0.90x the No-op cost), so it is an option, not this preset's default (README,
+  # "The margin at the model's own error")
 evaluation:
   episodes: 10
