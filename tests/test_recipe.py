@@ -194,6 +194,8 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     norm = (16 * rounds[-1]["rssm/rssm_error_k1"]) ** 0.5
     assert opened["gate"]["stop_margin"] == float("-inf") and opened["gate"]["stop_check"] is False
     assert opened["gate"]["one_step_error_norm"] == pytest.approx(norm)
+    assert (f"DeformNet's stop gate: open (margin -inf): the predicted gain logged at every step, no episode "
+            f"stopped; one-step error norm {norm:.3g}") in (tmp_path / "evaluate_2" / "metrics.md").read_text()
     assert payload["methods"]["DeformNet"]["gate"]["stop_margin"] == 0.0  # the run's own evaluation: the default
     evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episodes=2", "planning.stop_margin=auto",
                                                           "evaluation.compare_random=false"])

@@ -147,10 +147,15 @@ def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: P
                                                         world_model.embedding_dim) if measured else None),
         }
         source = " (auto: the model's one-step error norm)" if cfg.planning.stop_margin == "auto" else ""
-        table += (f"\n\n{label}'s stop gate: margin {gate['stop_margin']:.3g}{source}"
-                  + (", and the other head must expect a gain too (stop_check)" if gate["stop_check"] else "")
-                  + (f"; one-step error norm {gate['one_step_error_norm']:.3g}"
-                     if gate["one_step_error_norm"] is not None and not source else ""))
+        if gate["stop_margin"] == float("-inf"):
+            line = ("open (margin -inf): the predicted gain" + (" of both heads" if gate["stop_check"] else "")
+                    + " logged at every step, no episode stopped")
+        else:
+            line = (f"margin {gate['stop_margin']:.3g}{source}"
+                    + (", and the other head must expect a gain too (stop_check)" if gate["stop_check"] else ""))
+        norm = gate["one_step_error_norm"]
+        table += (f"\n\n{label}'s stop gate: {line}"
+                  + (f"; one-step error norm {norm:.3g}" if norm is not None and not source else ""))
     return results, table
 
 
