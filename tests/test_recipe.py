@@ -446,3 +446,14 @@ def test_the_stop_gate_with_the_ensemble_model_is_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match=r"planning.stop_margin=0.0: the stop gate reads the RSSM's posterior.*"
                                          r"add planning.stop_margin=null"):
         make_policy(cfg, encoder, make_world_model(cfg, encoder, env), env)
+
+
+def test_representation_rounds_freezes_the_encoder_after_that_many_rounds(tmp_path):
+    """representation.rounds=1: the NeRF and encoder train in the first round only; the dynamics keep training on
+    the frozen encoder in the next round."""
+    cfg = _cfg(tmp_path, ["representation.rounds=1", "evaluation.episodes=1", "evaluation.compare_random=false",
+                          "evaluation.compare_oracle=false", "diagnostics.enabled=false"])
+    deformnet.main(cfg)
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert state["progress"]["round"] == 2
+    assert state["progress"]["rep_updates"] == 6 and state["progress"]["dyn_updates"] == 12

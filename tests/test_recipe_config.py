@@ -208,3 +208,10 @@ def test_stop_margin_auto_reads_the_last_rounds_one_step_error_and_is_checked():
         validate_config(_compose(["planning.stop_margin=often"]))
     assert resolve_stop_margin(_compose(["planning.stop_margin=0.5"]), model) == 0.5
     assert resolve_stop_margin(_compose(["planning.stop_margin=null"]), model) is None
+
+
+def test_representation_rounds_is_null_or_a_positive_integer():
+    assert _compose([]).representation.rounds is None
+    validate_config(_compose(["representation.rounds=1"]))
+    with pytest.raises(ValueError, match="representation.rounds: expected null .* got 0"):
+        validate_config(_compose(["representation.rounds=0"]))

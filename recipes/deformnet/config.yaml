@@ -66,6 +66,8 @@ representation:
   deformation_dim: 64
   appearance_dim: 16
   updates: 300               # NeRFLoss gradient steps
+  rounds: null               # train the representation in the first N training rounds only (null: every round);
+                             # later rounds train the dynamics on the frozen encoder (Sec. III-C's "then we freeze")
   batch_size: 4              # observations per step
   num_rays: 512              # random rays per observation across all views
   lr: 5.0e-4

@@ -446,7 +446,8 @@ def main(cfg: DictConfig) -> dict:
         # train_order=sequential (paper Sec. III-C): the representation first, then the dynamics on the
         # frozen encoder's embeddings, re-encoded once. interleaved (Sec. IV-D): a block of each in turn,
         # the buffer re-encoded after every representation block.
-        rep_target = (round_ + 1) * cfg.representation.updates
+        rep_rounds = round_ + 1 if cfg.representation.rounds is None else min(round_ + 1, cfg.representation.rounds)
+        rep_target = rep_rounds * cfg.representation.updates  # representation.rounds: frozen after that many
         dyn_target = (round_ + 1) * cfg.dynamics.updates
         block = cfg.train_block
         encoder.train(), renderer.train(), world_model.train()

@@ -182,6 +182,9 @@ def validate_config(cfg: DictConfig) -> None:
     if not isinstance(timeout, (int, float)) or isinstance(timeout, bool) or not timeout > 0:
         raise ValueError(f"distributed.timeout_s: expected a positive number of seconds, got {timeout!r}")
     planner_seed(cfg)  # a bad planning.seed stops here, before any collection
+    rep_rounds = cfg.representation.rounds
+    if rep_rounds is not None and (isinstance(rep_rounds, bool) or not isinstance(rep_rounds, int) or rep_rounds < 1):
+        raise ValueError(f"representation.rounds: expected null (every round) or a positive integer, got {rep_rounds!r}")
     margin = cfg.planning.stop_margin
     if margin == "auto":
         if cfg.planning.objective != "embedding_distance":
