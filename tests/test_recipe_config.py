@@ -210,6 +210,15 @@ def test_stop_margin_auto_reads_the_last_rounds_one_step_error_and_is_checked():
     assert resolve_stop_margin(_compose(["planning.stop_margin=null"]), model) is None
 
 
+def test_last_error_norm_is_the_last_measured_rounds_and_none_without_one():
+    from deformnet_recipes.deformnet.deformnet_utils import last_error_norm
+
+    rungs = [{"rssm/rssm_error_k1": 0.25}, {"rssm/rssm_error_k1": 0.01}, {"nerf/psnr": 10.0}]
+    assert last_error_norm(rungs, 4) == pytest.approx(0.2)  # sqrt(4 * 0.01), not the first round's 1.0
+    assert last_error_norm([{"nerf/psnr": 10.0}], 4) is None
+    assert last_error_norm(None, 4) is None
+
+
 def test_representation_rounds_is_null_or_a_positive_integer():
     assert _compose([]).representation.rounds is None
     validate_config(_compose(["representation.rounds=1"]))

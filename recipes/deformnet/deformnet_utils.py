@@ -477,6 +477,15 @@ def planner_seed(cfg: DictConfig) -> int:
     return seed
 
 
+def last_error_norm(rungs: list[dict] | None, embedding_dim: int) -> float | None:
+    """:func:`deformnet_rl.diagnostics.one_step_error_norm` of the last round in ``rungs`` (the run's diagnostics
+    rounds) that measured the one-step error, or ``None`` when none did."""
+    measured = [r for r in (rungs or []) if "rssm/rssm_error_k1" in r]
+    if not measured:
+        return None
+    return one_step_error_norm({"rssm_error_k1": measured[-1]["rssm/rssm_error_k1"]}, embedding_dim)
+
+
 def resolve_stop_margin(cfg: DictConfig, world_model, rungs: list[dict] | None = None) -> float | None:
     """``planning.stop_margin`` as the float the gate compares with (``None``: no gate).
 
@@ -497,12 +506,12 @@ def resolve_stop_margin(cfg: DictConfig, world_model, rungs: list[dict] | None =
             raise ValueError(f"planning.stop_margin=auto is the one-step error of the predicted embedding, the unit of "
                              f"planning.objective=embedding_distance; with objective={cfg.planning.objective} give a "
                              "number (e.g. 0)")
-        measured = [r for r in (rungs or []) if "rssm/rssm_error_k1" in r]
-        if not measured:
+        norm = last_error_norm(rungs, world_model.embedding_dim)
+        if norm is None:
             raise ValueError("planning.stop_margin=auto needs the held-out one-step error that the diagnostics measure "
                              "after each round (diagnostics.enabled=true); this run or checkpoint has no diagnostics "
                              "round yet: give a number (e.g. 0)")
-        return one_step_error_norm({"rssm_error_k1": measured[-1]["rssm/rssm_error_k1"]}, world_model.embedding_dim)
+        return norm
     if isinstance(margin, bool):
         raise ValueError(f"planning.stop_margin: expected a number, null or auto, got {margin!r}")
     try:

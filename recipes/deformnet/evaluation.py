@@ -10,11 +10,11 @@ from tqdm.auto import tqdm
 
 from deformnet_recipes.deformnet.deformnet_utils import (
     ENV_METRICS,
+    last_error_norm,
     make_oracle_policy,
     make_policy,
     method_label,
 )
-from deformnet_rl.diagnostics import one_step_error_norm
 from deformnet_rl.scoring import cost_of, cost_reduction, results_table, step_ratios, step_table, summarise
 
 __all__ = ["check_same_start_states", "compare_methods", "compare_policies", "evaluate_checkpoint", "evaluate_policy", "noop_episodes",
@@ -140,11 +140,9 @@ def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: P
     policy = make_policy(cfg, encoder, world_model, env, rungs=rungs)
     results, table = compare_policies(cfg, env, {label: policy}, strips_dir=strips_dir, logger=logger)
     if getattr(policy, "stop_margin", None) is not None:
-        measured = [r for r in (rungs or []) if "rssm/rssm_error_k1" in r]
         gate = results[label]["gate"] = {
             "stop_margin": policy.stop_margin, "stop_check": policy.stop_check,
-            "one_step_error_norm": (one_step_error_norm({"rssm_error_k1": measured[-1]["rssm/rssm_error_k1"]},
-                                                        world_model.embedding_dim) if measured else None),
+            "one_step_error_norm": last_error_norm(rungs, world_model.embedding_dim),
         }
         source = " (auto: the model's one-step error norm)" if cfg.planning.stop_margin == "auto" else ""
         if gate["stop_margin"] == float("-inf"):
