@@ -448,6 +448,42 @@ def test_the_stop_gate_with_the_ensemble_model_is_a_clear_error(tmp_path):
         make_policy(cfg, encoder, make_world_model(cfg, encoder, env), env)
 
 
+def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dynamics(tmp_path, monkeypatch):
+    """representation.rounds=best: round 2's encoder ranks the held-out states worse than round 1's, so the
+    encoder and NeRF go back to round 1's weights and stay frozen, the dynamics train the round's updates once
+    more on them, and round 2 is measured again."""
+    real = deformnet.measure_rungs
+    rhos = iter([0.5, 0.7, 0.6, 0.1])  # rounds 0, 1, 2, then round 2 measured again (frozen: not compared)
+
+    def measure(*args, **kwargs):
+        rung = real(*args, **kwargs)
+        rung["encoder/embedding_cd_spearman"] = next(rhos)
+        return rung
+
+    monkeypatch.setattr(deformnet, "measure_rungs", measure)
+    cfg = _cfg(tmp_path, ["representation.rounds=best", "collect.rounds=2", "evaluation.episodes=1",
+                          "evaluation.compare_random=false", "evaluation.compare_oracle=false",
+                          "diagnostics.planner_episodes=0"])
+    deformnet.main(cfg)
+    assert next(rhos, None) is None  # measured four times
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    progress = state["progress"]
+    assert progress["round"] == 3 and progress["rep_frozen_at"] == 1
+    assert progress["rep_best"] == {"round": 1, "rho": 0.7, "rep_updates": 12}
+    assert progress["rep_discarded"] == {"round": 2, "rho": 0.6, "rep_updates": 18}
+    assert progress["rep_updates"] == 12 and progress["dyn_updates"] == 3 * 6 + 6 and progress["dyn_refit"] == 6
+    for name in ("encoder", "renderer"):  # the final model is round 1's representation
+        for key, value in state["rep_best_state"][name].items():
+            if key in ("embedding_loc", "embedding_scale"):
+                continue  # the embedding's standardisation is re-fitted to the grown buffer, frozen or not
+            assert torch.equal(state[name][key], value), (name, key)
+    rounds = [r.get("representation/round") for r in state["diagnostics"]]
+    assert rounds == [0.0, 1.0, 1.0]
+    assert state["diagnostics"][2]["encoder/embedding_cd_spearman_discarded"] == 0.6
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert [r["representation/round"] for r in metrics["diagnostics"]] == [0.0, 1.0, 1.0]
+
+
 def test_representation_rounds_freezes_the_encoder_after_that_many_rounds(tmp_path):
     """representation.rounds=1: the NeRF and encoder train in the first round only; the dynamics keep training on
     the frozen encoder in the next round."""

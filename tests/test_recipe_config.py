@@ -224,3 +224,8 @@ def test_representation_rounds_is_null_or_a_positive_integer():
     validate_config(_compose(["representation.rounds=1"]))
     with pytest.raises(ValueError, match="representation.rounds: expected null .* got 0"):
         validate_config(_compose(["representation.rounds=0"]))
+    validate_config(_compose(["representation.rounds=best"]))
+    with pytest.raises(ValueError, match="representation.rounds=best .* needs diagnostics.enabled=true"):
+        validate_config(_compose(["representation.rounds=best", "diagnostics.enabled=false"]))
+    with pytest.raises(ValueError, match="representation.rounds: expected .* got 'first'"):
+        validate_config(_compose(["representation.rounds=first"]))

@@ -67,7 +67,9 @@ representation:
   appearance_dim: 16
   updates: 300               # NeRFLoss gradient steps
   rounds: null               # train the representation in the first N training rounds only (null: every round);
-                             # later rounds train the dynamics on the frozen encoder (Sec. III-C's "then we freeze")
+                             # later rounds train the dynamics on the frozen encoder (Sec. III-C's "then we freeze").
+                             # best: every round until the held-out encoder rho (diagnostics) falls below an earlier
+                             # round's; then that round's encoder and NeRF come back, frozen, and the dynamics re-fit
   batch_size: 4              # observations per step
   num_rays: 512              # random rays per observation across all views
   lr: 5.0e-4

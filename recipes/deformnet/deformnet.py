@@ -25,6 +25,8 @@ from tqdm.auto import tqdm
 from deformnet_recipes.deformnet.deformnet_utils import (
     UNSTORED_KEYS,
     check_ray_backend,
+    clone_state,
+    is_better_representation,
     load_resume_checkpoint,
     log_scalars,
     make_env,
@@ -40,6 +42,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_world_model,
     method_label,
     refresh_embeddings,
+    representation_target,
     unwrapped_env,
     validate_config,
     with_embedding_slots,
@@ -257,6 +260,9 @@ def main(cfg: DictConfig) -> dict:
             ranks.local_batch_size(OmegaConf.select(cfg, key), key)
     except (ValueError, RuntimeError) as err:
         raise SystemExit(f"deformnet-rl train: {err}") from None
+    if ranks.enabled and cfg.representation.rounds == "best":
+        raise SystemExit("deformnet-rl train: representation.rounds=best is not supported under torchrun yet (rank 0 "
+                         "alone measures the encoder that decides it); use null, a number of rounds, or one process")
     if ranks.device != cfg.device:
         cfg.device = ranks.device  # cuda -> cuda:<LOCAL_RANK>
     main_rank = ranks.is_main
@@ -287,7 +293,11 @@ def main(cfg: DictConfig) -> dict:
     rank_dir = out if main_rank else out / "ranks" / str(ranks.rank)
     sequences, frames = make_replay_buffer(cfg, rank_dir, shares=ranks.world_size)
     logger = make_logger(cfg, out) if main_rank else None
-    progress = {"round": 0, "collected": 0, "next_traj_id": 0, "rep_updates": 0, "dyn_updates": 0}
+    progress = {"round": 0, "collected": 0, "next_traj_id": 0, "rep_updates": 0, "dyn_updates": 0,
+                # representation.rounds=best: the best round so far, the round it froze at, extra dynamics updates
+                "rep_best": None, "rep_frozen_at": None, "rep_discarded": None, "dyn_refit": 0}
+    keep_best = cfg.representation.rounds == "best"
+    best_state: dict | None = None  # the best round's encoder and NeRF weights (representation.rounds=best)
 
     buffer_dir = out / "buffer"
     wants_relabel = cfg.dynamics.relabel_fraction > 0 or cfg.dynamics.future_relabel_fraction > 0
@@ -314,7 +324,7 @@ def main(cfg: DictConfig) -> dict:
              "world_model": world_model.state_dict(), "rep_optim": rep_optim.state_dict(),
              "dyn_optim": dyn_optim.state_dict(), "rng": rng_state(), "buffer_len": len(sequences),
              "config": OmegaConf.to_container(cfg, resolve=True), "timings": timings,
-             "peak_rss_mb": peak_rss_mb, "diagnostics": rungs_history},
+             "peak_rss_mb": peak_rss_mb, "diagnostics": rungs_history, "rep_best_state": best_state},
             ckpt_path,
         )
 
@@ -340,6 +350,7 @@ def main(cfg: DictConfig) -> dict:
         timings.update(state["timings"])
         peak_rss_mb.update(state["peak_rss_mb"])
         rungs_history[:] = state.get("diagnostics", [])
+        best_state = state.get("rep_best_state")
         set_rng_state(state["rng"])
         if main_rank:
             print(f"resumed from {ckpt_path}: {progress}")
@@ -442,85 +453,111 @@ def main(cfg: DictConfig) -> dict:
             sync_buffer()
             mark("collect_mpc", t0)
 
-        # -- stage 2 + 3, in blocks of `train_block` updates (checkpoint checks between blocks).
-        # train_order=sequential (paper Sec. III-C): the representation first, then the dynamics on the
-        # frozen encoder's embeddings, re-encoded once. interleaved (Sec. IV-D): a block of each in turn,
-        # the buffer re-encoded after every representation block.
-        rep_rounds = round_ + 1 if cfg.representation.rounds is None else min(round_ + 1, cfg.representation.rounds)
-        rep_target = rep_rounds * cfg.representation.updates  # representation.rounds: frozen after that many
-        dyn_target = (round_ + 1) * cfg.dynamics.updates
-        block = cfg.train_block
-        encoder.train(), renderer.train(), world_model.train()
-        bar = tqdm(total=rep_target + dyn_target, initial=progress["rep_updates"] + progress["dyn_updates"],
-                   desc=f"train (round {round_})", unit="update", disable=not main_rank)
-        refreshed_for = None  # (encoder updates, buffer length) the stored embeddings were computed at
-        while progress["rep_updates"] < rep_target or progress["dyn_updates"] < dyn_target:
-            t0 = time.perf_counter()
-            n_rep = min(block, rep_target - progress["rep_updates"])
-            for _ in range(n_rep):
-                losses = rep_step(nerf_frames(frames.sample(), cfg.representation.train_on_next))
-                rep_optim.zero_grad()
-                sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
-                rep_optim.step()
-                progress["rep_updates"] += 1
-                bar.update(1)
-                if progress["rep_updates"] % cfg.representation.log_every == 0:
-                    log_scalars(logger, {"representation/loss_rec": float(losses["loss_rec"].detach()),
-                                         "representation/psnr": float(losses["psnr"])}, progress["rep_updates"])
-                    bar.set_postfix(psnr=f"{float(losses['psnr']):.1f}")
-            mark("representation", t0)
-            t0 = time.perf_counter()
-            encoder_training = progress["rep_updates"] < rep_target
-            n_dyn = min(block, dyn_target - progress["dyn_updates"])
-            if cfg.train_order == "sequential" and encoder_training:
-                n_dyn = 0  # its embeddings would be stale at the next refresh
-            if n_dyn > 0 and refreshed_for != (progress["rep_updates"], len(sequences)):
-                # only when the encoder or the buffer changed
-                refresh_embeddings(sequences, encoder)
-                if relabeler.fraction > 0:
-                    update_goal_pool(relabeler, sequences.storage, cfg.dynamics.relabel_goals, cfg.seed, pool_cache,
-                                     ranks, pairwise_cost=relabel_cost[0])
-                refreshed_for = (progress["rep_updates"], len(sequences))
-            for _ in range(n_dyn):
-                batch = sequences.sample().reshape(-1, cfg.dynamics.sequence_length)  # this rank's share
-                batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg.dynamics.reward_scale)
-                batch = relabeler(batch)
-                losses = dyn_step(batch)
-                total = sum(v for k, v in losses.items() if k.startswith("loss_"))
-                dyn_optim.zero_grad()
-                total.backward()
-                torch.nn.utils.clip_grad_norm_(world_model.parameters(), 100.0)
-                dyn_optim.step()
-                progress["dyn_updates"] += 1
-                bar.update(1)
-                if progress["dyn_updates"] % cfg.dynamics.log_every == 0:
-                    log_scalars(logger, {f"dynamics/{k}": float(v.detach()) for k, v in losses.items()},
-                                progress["dyn_updates"])
-                    bar.set_postfix(embedding_mse=f"{float(losses['embedding_mse']):.2f}",
-                                    reward_mae=f"{float(losses['reward_mae']):.3f}")
-            mark("dynamics", t0)
-            more = progress["rep_updates"] < rep_target or progress["dyn_updates"] < dyn_target
-            if more:
-                periodic_checkpoint()
-        periodic_checkpoint.force()  # the end of the round's training, once
-        bar.close()
-        ranks.check_in_sync(encoder, renderer, world_model, what="models")  # DDP kept them equal
-        if not main_rank:
-            progress["round"] = round_ + 1
-            continue
-        save_model_figures(out / f"model_round{round_}.png", encoder, renderer, world_model, sequences.storage,
-                           max_steps, logger=logger, step=progress["rep_updates"])
-        if cfg.diagnostics.enabled and len(rungs_history) <= round_:
-            t0 = time.perf_counter()
-            rung = measure_rungs(cfg, encoder, renderer, world_model, heldout, goals, goal_costs,
-                                 closed_loop if cfg.diagnostics.planner_episodes > 0 else None)
-            rungs_history.append(rung)
-            log_scalars(logger, {f"diagnostics/{k}": v for k, v in rung.items()}, progress["rep_updates"])
-            save_rungs_figure(rungs_history, out / "diagnostics.png", logger=logger, step=progress["rep_updates"])
-            print(f"diagnostics, round {round_}: " + ", ".join(f"{k} {v:.3g}" for k, v in rung.items()
-                                                                if "_k" not in k or k.endswith("_k1")))
-            mark("diagnostics", t0)
+        while True:  # once more when representation.rounds=best restored an earlier representation
+            # -- stage 2 + 3, in blocks of `train_block` updates (checkpoint checks between blocks).
+            # train_order=sequential (paper Sec. III-C): the representation first, then the dynamics on the
+            # frozen encoder's embeddings, re-encoded once. interleaved (Sec. IV-D): a block of each in turn,
+            # the buffer re-encoded after every representation block.
+            rep_target = representation_target(cfg, round_, progress)  # representation.rounds: when it freezes
+            dyn_target = (round_ + 1) * cfg.dynamics.updates + progress["dyn_refit"]
+            block = cfg.train_block
             encoder.train(), renderer.train(), world_model.train()
+            bar = tqdm(total=rep_target + dyn_target, initial=progress["rep_updates"] + progress["dyn_updates"],
+                       desc=f"train (round {round_})", unit="update", disable=not main_rank)
+            refreshed_for = None  # (encoder updates, buffer length) the stored embeddings were computed at
+            while progress["rep_updates"] < rep_target or progress["dyn_updates"] < dyn_target:
+                t0 = time.perf_counter()
+                n_rep = min(block, rep_target - progress["rep_updates"])
+                for _ in range(n_rep):
+                    losses = rep_step(nerf_frames(frames.sample(), cfg.representation.train_on_next))
+                    rep_optim.zero_grad()
+                    sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
+                    rep_optim.step()
+                    progress["rep_updates"] += 1
+                    bar.update(1)
+                    if progress["rep_updates"] % cfg.representation.log_every == 0:
+                        log_scalars(logger, {"representation/loss_rec": float(losses["loss_rec"].detach()),
+                                             "representation/psnr": float(losses["psnr"])}, progress["rep_updates"])
+                        bar.set_postfix(psnr=f"{float(losses['psnr']):.1f}")
+                mark("representation", t0)
+                t0 = time.perf_counter()
+                encoder_training = progress["rep_updates"] < rep_target
+                n_dyn = min(block, dyn_target - progress["dyn_updates"])
+                if cfg.train_order == "sequential" and encoder_training:
+                    n_dyn = 0  # its embeddings would be stale at the next refresh
+                if n_dyn > 0 and refreshed_for != (progress["rep_updates"], len(sequences)):
+                    # only when the encoder or the buffer changed
+                    refresh_embeddings(sequences, encoder)
+                    if relabeler.fraction > 0:
+                        update_goal_pool(relabeler, sequences.storage, cfg.dynamics.relabel_goals, cfg.seed, pool_cache,
+                                         ranks, pairwise_cost=relabel_cost[0])
+                    refreshed_for = (progress["rep_updates"], len(sequences))
+                for _ in range(n_dyn):
+                    batch = sequences.sample().reshape(-1, cfg.dynamics.sequence_length)  # this rank's share
+                    batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg.dynamics.reward_scale)
+                    batch = relabeler(batch)
+                    losses = dyn_step(batch)
+                    total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+                    dyn_optim.zero_grad()
+                    total.backward()
+                    torch.nn.utils.clip_grad_norm_(world_model.parameters(), 100.0)
+                    dyn_optim.step()
+                    progress["dyn_updates"] += 1
+                    bar.update(1)
+                    if progress["dyn_updates"] % cfg.dynamics.log_every == 0:
+                        log_scalars(logger, {f"dynamics/{k}": float(v.detach()) for k, v in losses.items()},
+                                    progress["dyn_updates"])
+                        bar.set_postfix(embedding_mse=f"{float(losses['embedding_mse']):.2f}",
+                                        reward_mae=f"{float(losses['reward_mae']):.3f}")
+                mark("dynamics", t0)
+                more = progress["rep_updates"] < rep_target or progress["dyn_updates"] < dyn_target
+                if more:
+                    periodic_checkpoint()
+            periodic_checkpoint.force()  # the end of the round's training, once
+            bar.close()
+            ranks.check_in_sync(encoder, renderer, world_model, what="models")  # DDP kept them equal
+            if not main_rank:
+                break
+            save_model_figures(out / f"model_round{round_}.png", encoder, renderer, world_model, sequences.storage,
+                               max_steps, logger=logger, step=progress["rep_updates"])
+            if cfg.diagnostics.enabled and len(rungs_history) <= round_:
+                t0 = time.perf_counter()
+                rung = measure_rungs(cfg, encoder, renderer, world_model, heldout, goals, goal_costs,
+                                     closed_loop if cfg.diagnostics.planner_episodes > 0 else None)
+                if keep_best:  # which round's encoder and NeRF this round's model uses
+                    frozen_at = progress["rep_frozen_at"]
+                    rung["representation/round"] = float(round_ if frozen_at is None else frozen_at)
+                    discarded = progress["rep_discarded"]
+                    if discarded is not None and discarded["round"] == round_:
+                        rung["encoder/embedding_cd_spearman_discarded"] = discarded["rho"]
+                rungs_history.append(rung)
+                log_scalars(logger, {f"diagnostics/{k}": v for k, v in rung.items()}, progress["rep_updates"])
+                save_rungs_figure(rungs_history, out / "diagnostics.png", logger=logger, step=progress["rep_updates"])
+                print(f"diagnostics, round {round_}: " + ", ".join(f"{k} {v:.3g}" for k, v in rung.items()
+                                                                    if "_k" not in k or k.endswith("_k1")))
+                mark("diagnostics", t0)
+                encoder.train(), renderer.train(), world_model.train()
+            if not keep_best or progress["rep_frozen_at"] is not None:
+                break
+            rho = rungs_history[round_]["encoder/embedding_cd_spearman"]
+            best = progress["rep_best"]
+            if is_better_representation(rho, best):  # the best so far: remember it, go on training it
+                progress["rep_best"] = {"round": round_, "rho": rho, "rep_updates": progress["rep_updates"]}
+                best_state = {"encoder": clone_state(encoder), "renderer": clone_state(renderer)}
+                break
+            # worse than an earlier round on the held-out states: back to that round's encoder and NeRF, frozen
+            # from now on, and this round's dynamics updates once more on its embeddings (then re-measured)
+            encoder.load_state_dict(best_state["encoder"])
+            renderer.load_state_dict(best_state["renderer"])
+            progress["rep_discarded"] = {"round": round_, "rho": rho, "rep_updates": progress["rep_updates"]}
+            progress["rep_frozen_at"] = best["round"]
+            progress["rep_updates"] = best["rep_updates"]
+            progress["dyn_refit"] += cfg.dynamics.updates
+            rungs_history.pop()
+            print(f"representation.rounds=best: round {round_}'s encoder rho {rho:.3f} < round {best['round']}'s "
+                  f"{best['rho']:.3f}: back to round {best['round']}'s encoder and NeRF, frozen from now on; the "
+                  f"dynamics re-fit to them ({cfg.dynamics.updates} updates) and the round is measured again")
+            periodic_checkpoint.force()
         progress["round"] = round_ + 1
         periodic_checkpoint.force()
 

@@ -183,8 +183,14 @@ def validate_config(cfg: DictConfig) -> None:
         raise ValueError(f"distributed.timeout_s: expected a positive number of seconds, got {timeout!r}")
     planner_seed(cfg)  # a bad planning.seed stops here, before any collection
     rep_rounds = cfg.representation.rounds
-    if rep_rounds is not None and (isinstance(rep_rounds, bool) or not isinstance(rep_rounds, int) or rep_rounds < 1):
-        raise ValueError(f"representation.rounds: expected null (every round) or a positive integer, got {rep_rounds!r}")
+    if rep_rounds == "best":
+        if not cfg.diagnostics.enabled:
+            raise ValueError("representation.rounds=best keeps the round whose encoder ranks the held-out states best, "
+                             "which the diagnostics measure after each round; it needs diagnostics.enabled=true")
+    elif rep_rounds is not None and (isinstance(rep_rounds, bool) or not isinstance(rep_rounds, int)
+                                     or rep_rounds < 1):
+        raise ValueError("representation.rounds: expected null (every round), a positive integer or 'best', "
+                         f"got {rep_rounds!r}")
     margin = cfg.planning.stop_margin
     if margin == "auto":
         if cfg.planning.objective != "embedding_distance":
@@ -475,6 +481,37 @@ def planner_seed(cfg: DictConfig) -> int:
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ValueError(f"planning.seed: expected an integer or null, got {seed!r}")
     return seed
+
+
+def representation_target(cfg: DictConfig, round_: int, progress: dict) -> int:
+    """The encoder and NeRF updates the training of round ``round_`` (0 first) goes up to.
+
+    ``representation.rounds``: ``null`` trains them every round; ``N`` in the first N rounds only; ``best`` every
+    round until one ranks the held-out states worse than an earlier one (``progress["rep_frozen_at"]``, set by the
+    recipe), then never again.
+    """
+    rounds = cfg.representation.rounds
+    if rounds == "best":
+        frozen_at = progress.get("rep_frozen_at")
+        rounds = None if frozen_at is None else frozen_at + 1
+    done = round_ + 1 if rounds is None else min(round_ + 1, rounds)
+    return done * cfg.representation.updates
+
+
+def is_better_representation(rho: float, best: dict | None) -> bool:
+    """``representation.rounds=best``: whether this round's held-out encoder rank correlation ``rho`` is at least
+    the best earlier round's (``best``: ``{"rho": ...}``, ``None`` in round 0). A NaN is never better than a number,
+    and any number is better than a NaN."""
+    if best is None:
+        return True
+    if math.isnan(rho):
+        return math.isnan(best["rho"])
+    return math.isnan(best["rho"]) or rho >= best["rho"]
+
+
+def clone_state(module: torch.nn.Module) -> dict:
+    """A detached copy of ``module``'s state dict (it does not follow later updates)."""
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
 
 
 def last_error_norm(rungs: list[dict] | None, embedding_dim: int) -> float | None:
