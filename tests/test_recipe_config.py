@@ -225,6 +225,8 @@ def test_representation_rounds_is_null_or_a_positive_integer():
     with pytest.raises(ValueError, match="representation.rounds: expected null .* got 0"):
         validate_config(_compose(["representation.rounds=0"]))
     validate_config(_compose(["representation.rounds=best"]))
+    # the long preset chooses the round by the encoder's held-out rho (README, "Choosing the round by the encoder's rho")
+    assert _compose(["preset=cpu_long"]).representation.rounds == "best"
     with pytest.raises(ValueError, match="representation.rounds=best .* needs diagnostics.enabled=true"):
         validate_config(_compose(["representation.rounds=best", "diagnostics.enabled=false"]))
     with pytest.raises(ValueError, match="representation.rounds: expected .* got 'first'"):

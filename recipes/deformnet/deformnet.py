@@ -393,8 +393,10 @@ def main(cfg: DictConfig) -> dict:
         factory = primer = None
         if policy is not None:
             weights = [{k: v.detach().clone() for k, v in m.state_dict().items()} for m in (encoder, world_model)]
-            factory = functools.partial(make_worker_policy, cfg, env.action_spec.clone(), *weights,
-                                        stop_margin=getattr(policy, "stop_margin", None))
+            # one factory per worker: each worker's planner draws its own samples
+            factory = [functools.partial(make_worker_policy, cfg, env.action_spec.clone(), *weights,
+                                         stop_margin=getattr(policy, "stop_margin", None), worker=i)
+                       for i in range(cfg.collect.workers)]
             primer = policy.make_tensordict_primer() if hasattr(policy, "make_tensordict_primer") else None
         env_fn = functools.partial(make_worker_env, cfg, primer)
         return cfg.collect.workers, env_fn, factory, cfg.seed + 1_000_003 * (1 + progress["collected"]), cfg

@@ -594,13 +594,17 @@ class _ActionSpecOnly:
 
 
 def make_worker_policy(cfg: DictConfig, action_spec, encoder_state: dict, world_model_state: dict, *,
-                       stop_margin: float | None = None):
+                       stop_margin: float | None = None, worker: int = 0):
     """``policy_factory`` of a collector worker (``collect.workers > 1``): the MPC policy rebuilt in the
     worker from the current weights (the planners hold ``torch.Generator`` objects, which do not pickle).
     ``stop_margin``: the gate's margin as the main process resolved it (``planning.stop_margin=auto`` reads
-    the diagnostics, which the workers do not have)."""
+    the diagnostics, which the workers do not have). ``worker``: the worker's index; each worker's planner draws
+    its own samples (seed ``planner_seed + 7919 * worker``), so two workers that start from the same state with
+    the same goal still collect different trajectories."""
     if stop_margin is not None:
         cfg = OmegaConf.merge(cfg, {"planning": {"stop_margin": float(stop_margin)}})
+    if worker:
+        cfg = OmegaConf.merge(cfg, {"planning": {"seed": planner_seed(cfg) + 7919 * worker}})
     env = _ActionSpecOnly(action_spec)
     encoder, _ = make_representation(cfg, env)
     encoder.load_state_dict(encoder_state)

@@ -15,6 +15,11 @@ representation:
   nerf_layers: 3
   updates: 200
   batch_size: 2
+  # back to the round whose encoder ranks the held-out states best, frozen, when a later round ranks them worse: it
+  # passed a rule fixed beforehand on six models' train goals (mean 0.96x -> 0.84x the No-op cost, none worse beyond
+  # noise); on the test goals it helped Pinch (1.00x -> 0.60x, 0.94x -> 0.50x) and cost Push (1.14x -> 1.67x) and
+  # Poke (0.82x -> 1.01x) (README, "Choosing the round by the encoder's rho")
+  rounds: best
 dynamics:
   updates: 1200
   # decode the first posterior too (DreamerV2's way): measured on this preset, seed 0, it left Poke level and
