@@ -231,3 +231,19 @@ def test_representation_rounds_is_null_or_a_positive_integer():
         validate_config(_compose(["representation.rounds=best", "diagnostics.enabled=false"]))
     with pytest.raises(ValueError, match="representation.rounds: expected .* got 'first'"):
         validate_config(_compose(["representation.rounds=first"]))
+
+
+def test_each_collector_worker_plans_with_its_own_seed(monkeypatch):
+    """collect.workers > 1: worker k's planner is seeded planner_seed + 7919 k, so two workers that start from the
+    same state with the same goal still draw different candidates; worker 0 plans as one process would."""
+    import deformnet_recipes.deformnet.deformnet_utils as utils
+
+    cfg = _compose(["task=synthetic_poke", "seed=3"])
+    env = utils.make_env(cfg)
+    encoder, _ = utils.make_representation(cfg, env)
+    world_model = utils.make_world_model(cfg, encoder, env)
+    seeds = []
+    monkeypatch.setattr(utils, "make_policy", lambda cfg, *args, **kwargs: seeds.append(utils.planner_seed(cfg)))
+    for worker in (0, 1, 2):
+        utils.make_worker_policy(cfg, env.action_spec, encoder.state_dict(), world_model.state_dict(), worker=worker)
+    assert seeds == [3, 3 + 7919, 3 + 2 * 7919]
