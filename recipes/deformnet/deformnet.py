@@ -392,9 +392,10 @@ def main(cfg: DictConfig) -> dict:
             return None
         factory = primer = None
         if policy is not None:
-            weights = [{k: v.detach().clone() for k, v in m.state_dict().items()} for m in (encoder, world_model)]
+            weights = [clone_state(m) for m in (encoder, world_model)]
+            action_spec = env.action_spec.clone()
             # one factory per worker: each worker's planner draws its own samples
-            factory = [functools.partial(make_worker_policy, cfg, env.action_spec.clone(), *weights,
+            factory = [functools.partial(make_worker_policy, cfg, action_spec, *weights,
                                          stop_margin=getattr(policy, "stop_margin", None), worker=i)
                        for i in range(cfg.collect.workers)]
             primer = policy.make_tensordict_primer() if hasattr(policy, "make_tensordict_primer") else None
