@@ -191,3 +191,46 @@ def test_fewer_trajectories_than_ranks_is_an_error_under_torchrun(tmp_path):
     done = _torchrun(tmp_path, "collect.random_trajectories=1", "collect.rounds=0")
     assert done.returncode != 0
     assert "2 ranks but the buffer holds 1 trajectories" in done.stderr + done.stdout
+
+
+# rank 0 alone measures the diagnostics: the held-out rho below is patched there, the same sequence as
+# tests/test_recipe.py's single-process run of representation.rounds=best
+_PATCHED_RHO = """
+import sys
+from deformnet_recipes.deformnet import deformnet
+from deformnet_recipes.cli import main
+
+real, rhos = deformnet.measure_rungs, iter([0.5, 0.7, 0.6, 0.1])
+
+def measure(*args, **kwargs):
+    rung = real(*args, **kwargs)
+    rung["encoder/embedding_cd_spearman"] = next(rhos)
+    return rung
+
+deformnet.measure_rungs = measure
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_representation_rounds_best_under_torchrun_restores_the_best_round_on_every_rank(tmp_path):
+    """Rank 0 measures rho (0.5, 0.7, then 0.6: worse than round 1); both ranks go back to round 1's encoder and
+    NeRF and re-fit the dynamics together. The recipe checks after each round that the ranks' models are
+    bit-for-bit equal, so a rank that kept its own weights, or skipped the re-fit, fails the run."""
+    from test_recipe import TINY
+
+    script = tmp_path / "patched_train.py"
+    script.write_text(_PATCHED_RHO)
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2", str(script),
+           "train", *TINY, f"output_dir={run}", "representation.rounds=best", "collect.rounds=2",
+           "evaluation.episodes=1", "evaluation.compare_random=false", "evaluation.compare_oracle=false",
+           "diagnostics.planner_episodes=0"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=400, env={**os.environ, "HYDRA_FULL_ERROR": "1"})
+    assert done.returncode == 0, done.stderr[-3000:]
+    state = load_checkpoint(run / "checkpoint.pt")
+    progress = state["progress"]
+    assert progress["round"] == 3 and progress["rep_frozen_at"] == 1
+    assert progress["rep_best"] == {"round": 1, "rho": 0.7, "rep_updates": 12}
+    assert progress["rep_updates"] == 12 and progress["dyn_updates"] == 3 * 6 + 6 and progress["dyn_refit"] == 6
+    assert [r["representation/round"] for r in state["diagnostics"]] == [0.0, 1.0, 1.0]
+    assert done.stdout.count("back to round 1's encoder and NeRF") == 1  # printed by rank 0 alone

@@ -494,19 +494,3 @@ def test_representation_rounds_freezes_the_encoder_after_that_many_rounds(tmp_pa
     assert state["progress"]["round"] == 2
     assert state["progress"]["rep_updates"] == 6 and state["progress"]["dyn_updates"] == 12
 
-
-def test_representation_rounds_best_under_torchrun_is_a_one_line_error(tmp_path, monkeypatch):
-    """rank 0 alone measures the encoder that decides representation.rounds=best: under torchrun it is refused
-    before anything is built or written."""
-
-    class _TwoRanks:
-        enabled, device, is_main, rank, world_size = True, "cpu", True, 0, 2
-
-        def local_batch_size(self, batch, key):
-            return batch
-
-    monkeypatch.setattr(deformnet.DistributedContext, "from_environment", lambda *a, **k: _TwoRanks())
-    cfg = _cfg(tmp_path / "run", ["representation.rounds=best"])
-    with pytest.raises(SystemExit, match="representation.rounds=best is not supported under torchrun"):
-        deformnet.main(cfg)
-    assert not (tmp_path / "run").exists()

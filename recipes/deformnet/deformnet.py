@@ -260,9 +260,6 @@ def main(cfg: DictConfig) -> dict:
             ranks.local_batch_size(OmegaConf.select(cfg, key), key)
     except (ValueError, RuntimeError) as err:
         raise SystemExit(f"deformnet-rl train: {err}") from None
-    if ranks.enabled and cfg.representation.rounds == "best":
-        raise SystemExit("deformnet-rl train: representation.rounds=best is not supported under torchrun yet (rank 0 "
-                         "alone measures the encoder that decides it); use null, a number of rounds, or one process")
     if ranks.device != cfg.device:
         cfg.device = ranks.device  # cuda -> cuda:<LOCAL_RANK>
     main_rank = ranks.is_main
@@ -439,6 +436,28 @@ def main(cfg: DictConfig) -> dict:
         start = float(np.mean([cost_of(r, cfg.task.metrics)[1] for r in noop_episodes(rows)]))
         return final, start
 
+    def measure_round(round_: int) -> None:
+        """Rank 0, after a round's training: the model figure and (once per round) the diagnostics rungs."""
+        save_model_figures(out / f"model_round{round_}.png", encoder, renderer, world_model, sequences.storage,
+                           max_steps, logger=logger, step=progress["rep_updates"])
+        if cfg.diagnostics.enabled and len(rungs_history) <= round_:
+            t0 = time.perf_counter()
+            rung = measure_rungs(cfg, encoder, renderer, world_model, heldout, goals, goal_costs,
+                                 closed_loop if cfg.diagnostics.planner_episodes > 0 else None)
+            if keep_best:  # which round's encoder and NeRF this round's model uses
+                frozen_at = progress["rep_frozen_at"]
+                rung["representation/round"] = float(round_ if frozen_at is None else frozen_at)
+                discarded = progress["rep_discarded"]
+                if discarded is not None and discarded["round"] == round_:
+                    rung["encoder/embedding_cd_spearman_discarded"] = discarded["rho"]
+            rungs_history.append(rung)
+            log_scalars(logger, {f"diagnostics/{k}": v for k, v in rung.items()}, progress["rep_updates"])
+            save_rungs_figure(rungs_history, out / "diagnostics.png", logger=logger, step=progress["rep_updates"])
+            print(f"diagnostics, round {round_}: " + ", ".join(f"{k} {v:.3g}" for k, v in rung.items()
+                                                                if "_k" not in k or k.endswith("_k1")))
+            mark("diagnostics", t0)
+            encoder.train(), renderer.train(), world_model.train()
+
     for round_ in range(progress["round"], cfg.collect.rounds + 1):
         target_collected = cfg.collect.random_trajectories + round_ * cfg.collect.trajectories_per_round
         if round_ > 0 and progress["collected"] < target_collected:
@@ -519,30 +538,13 @@ def main(cfg: DictConfig) -> dict:
             periodic_checkpoint.force()  # the end of the round's training, once
             bar.close()
             ranks.check_in_sync(encoder, renderer, world_model, what="models")  # DDP kept them equal
-            if not main_rank:
-                break
-            save_model_figures(out / f"model_round{round_}.png", encoder, renderer, world_model, sequences.storage,
-                               max_steps, logger=logger, step=progress["rep_updates"])
-            if cfg.diagnostics.enabled and len(rungs_history) <= round_:
-                t0 = time.perf_counter()
-                rung = measure_rungs(cfg, encoder, renderer, world_model, heldout, goals, goal_costs,
-                                     closed_loop if cfg.diagnostics.planner_episodes > 0 else None)
-                if keep_best:  # which round's encoder and NeRF this round's model uses
-                    frozen_at = progress["rep_frozen_at"]
-                    rung["representation/round"] = float(round_ if frozen_at is None else frozen_at)
-                    discarded = progress["rep_discarded"]
-                    if discarded is not None and discarded["round"] == round_:
-                        rung["encoder/embedding_cd_spearman_discarded"] = discarded["rho"]
-                rungs_history.append(rung)
-                log_scalars(logger, {f"diagnostics/{k}": v for k, v in rung.items()}, progress["rep_updates"])
-                save_rungs_figure(rungs_history, out / "diagnostics.png", logger=logger, step=progress["rep_updates"])
-                print(f"diagnostics, round {round_}: " + ", ".join(f"{k} {v:.3g}" for k, v in rung.items()
-                                                                    if "_k" not in k or k.endswith("_k1")))
-                mark("diagnostics", t0)
-                encoder.train(), renderer.train(), world_model.train()
+            if main_rank:
+                measure_round(round_)
             if not keep_best or progress["rep_frozen_at"] is not None:
                 break
-            rho = rungs_history[round_]["encoder/embedding_cd_spearman"]
+            # rank 0 alone measured the held-out rho; every rank takes the same decision from it and keeps (or
+            # restores) its own copy of the best round's weights, which DDP kept equal on all ranks
+            rho = ranks.broadcast(rungs_history[round_]["encoder/embedding_cd_spearman"] if main_rank else None)
             best = progress["rep_best"]
             if is_better_representation(rho, best):  # the best so far: remember it, go on training it
                 progress["rep_best"] = {"round": round_, "rho": rho, "rep_updates": progress["rep_updates"]}
@@ -556,10 +558,12 @@ def main(cfg: DictConfig) -> dict:
             progress["rep_frozen_at"] = best["round"]
             progress["rep_updates"] = best["rep_updates"]
             progress["dyn_refit"] += cfg.dynamics.updates
-            rungs_history.pop()
-            print(f"representation.rounds=best: round {round_}'s encoder rho {rho:.3f} < round {best['round']}'s "
-                  f"{best['rho']:.3f}: back to round {best['round']}'s encoder and NeRF, frozen from now on; the "
-                  f"dynamics re-fit to them ({cfg.dynamics.updates} updates) and the round is measured again")
+            if main_rank:
+                rungs_history.pop()
+                print(f"representation.rounds=best: round {round_}'s encoder rho {rho:.3f} < round {best['round']}'s "
+                      f"{best['rho']:.3f}: back to round {best['round']}'s encoder and NeRF, frozen from now on; "
+                      f"the dynamics re-fit to them ({cfg.dynamics.updates} updates) and the round is measured "
+                      "again")
             periodic_checkpoint.force()
         progress["round"] = round_ + 1
         periodic_checkpoint.force()
