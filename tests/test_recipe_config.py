@@ -176,7 +176,7 @@ def test_stop_check_is_a_checked_bool_off_by_default_and_needs_the_gate():
     from deformnet_recipes.deformnet.deformnet_utils import make_policy
 
     assert _compose([]).planning.stop_check is False
-    long = _compose(["preset=cpu_long"])  # the long preset asks both heads (README, "Asking the other head too")
+    long = _compose(["preset=cpu_long"])  # the long preset asks both heads (docs/learning.md, "Asking the other head too")
     assert long.planning.stop_check is True and long.planning.stop_margin == 0.0
     validate_config(long)
     with pytest.raises(ValueError, match="planning.stop_check: expected true or false, got 'maybe'"):
@@ -225,7 +225,7 @@ def test_representation_rounds_is_null_or_a_positive_integer():
     with pytest.raises(ValueError, match="representation.rounds: expected null .* got 0"):
         validate_config(_compose(["representation.rounds=0"]))
     validate_config(_compose(["representation.rounds=best"]))
-    # the long preset chooses the round by the encoder's held-out rho (README, "Choosing the round by the encoder's rho")
+    # the long preset chooses the round by the encoder's held-out rho (docs/learning.md, "Choosing the round by the encoder's rho")
     assert _compose(["preset=cpu_long"]).representation.rounds == "best"
     with pytest.raises(ValueError, match="representation.rounds=best .* needs diagnostics.enabled=true"):
         validate_config(_compose(["representation.rounds=best", "diagnostics.enabled=false"]))
