@@ -1,7 +1,7 @@
 # @package _global_
 # The longer CPU run (under an hour on 2 cores for Pinch): about 2x the random data of `cpu`, two MPC rounds,
 # more dynamics updates, 10 test episodes. The NeRF keeps the quickstart's 200 updates per round: with 600
-# the Pinch run ended at 1.37x the No-op cost, with 200 at 0.89x (seed 0, 10 episodes; README).
+# the Pinch run ended at 1.37x the No-op cost, with 200 at 0.89x (seed 0, 10 episodes; docs/learning.md).
 preset:
   name: cpu_long
 env:
@@ -18,23 +18,23 @@ representation:
   # back to the round whose encoder ranks the held-out states best, frozen, when a later round ranks them worse: it
   # passed a rule fixed beforehand on six models' train goals (mean 0.96x -> 0.84x the No-op cost, none worse beyond
   # noise); on the test goals it helped Pinch (1.00x -> 0.60x, 0.94x -> 0.50x) and cost Push (1.14x -> 1.67x) and
-  # Poke (0.82x -> 1.01x) (README, "Choosing the round by the encoder's rho")
+  # Poke (0.82x -> 1.01x) (docs/learning.md, "Choosing the round by the encoder's rho")
   rounds: best
 dynamics:
   updates: 1200
   # decode the first posterior too (DreamerV2's way): measured on this preset, seed 0, it left Poke level and
-  # lowered the cost on Pinch (0.70x -> 0.66x the No-op's), Pile, Transport and Push (README, "Decoding the
+  # lowered the cost on Pinch (0.70x -> 0.66x the No-op's), Pile, Transport and Push (docs/learning.md, "Decoding the
   # first posterior"); SyntheticPoke sets it too; the quickstart (`cpu`) keeps eq. (4) as written, not re-measured
   decode_initial: true
 planning:
   # the gate acts only when the reward head agrees with the embedding distance: decided on the train goals, where it
-  # never raised the cost (11 (task, objective) pairs, seed 0) and lowered it on Pile, Transport and Push (README,
+  # never raised the cost (11 (task, objective) pairs, seed 0) and lowered it on Pile, Transport and Push (docs/learning.md,
   # "Asking the other head too"); on the test goals it pulls Pile and Push toward No-op and stops Transport's
   # good first pushes
   stop_check: true
   # stop_margin stays 0 (the default): margin=auto (act only on a gain above the model's one-step error norm) passed a
   # rule fixed beforehand on five models' train goals, then two more models' train goals contradicted it (Pinch
-  # 0.75x -> 0.84x, Poke 0.83x -> 0.90x the No-op cost), so it is an option, not this preset's default (README,
+  # 0.75x -> 0.84x, Poke 0.83x -> 0.90x the No-op cost), so it is an option, not this preset's default (docs/learning.md,
   # "The margin at the model's own error")
 evaluation:
   episodes: 10
