@@ -482,6 +482,7 @@ def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dyn
     assert state["diagnostics"][2]["encoder/embedding_cd_spearman_discarded"] == 0.6
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert [r["representation/round"] for r in metrics["diagnostics"]] == [0.0, 1.0, 1.0]
+    assert (tmp_path / "diagnostics.png").stat().st_size > 10_000  # with the discarded rho and "2 (1)" on its axis
 
 
 def test_representation_rounds_freezes_the_encoder_after_that_many_rounds(tmp_path):

@@ -116,8 +116,9 @@ def measure_rungs(cfg, encoder, renderer, world_model, heldout: TensorDict, goal
 
 def _rank_panel(ax, rounds, curves: dict, baseline: str, title: str) -> None:
     """A rank-correlation panel: one line per curve over rounds, the uninformed 0 dashed."""
-    for (label, values), marker in zip(curves.items(), "os", strict=False):
-        ax.plot(rounds, values, f"{marker}-", label=label)
+    for (label, values), style in zip(curves.items(), ("o-", "s-", "o:", "s:"), strict=False):
+        if not np.all(np.isnan(np.asarray(values, dtype=float))):
+            ax.plot(rounds, values, style, label=label)
     ax.axhline(0, color="k", ls="--", label=baseline)
     ax.set_ylim(-1, 1)
     ax.set_title(title, fontsize=9)
@@ -142,8 +143,14 @@ def save_rungs_figure(history: list[dict], path: Path, *, logger=None, step: int
     ax2.set_ylim(0, 1)
     ax.set_title("1 NeRF: object PSNR (dB), mask IoU", fontsize=9)
     ax.legend(fontsize=7, loc="lower left"), ax2.legend(fontsize=7, loc="lower right")
+    # representation.rounds=best: the rho of a round's representation that was discarded (x), and the round each
+    # model's encoder comes from on the x axis ("2 (1)": round 2 uses round 1's encoder and NeRF)
     _rank_panel(axes[1], rounds, {"encoder": get("encoder/embedding_cd_spearman")}, "shape-blind",
                 "2 encoder: Spearman(|e_d - e_d'|, CD)")
+    discarded = get("encoder/embedding_cd_spearman_discarded")
+    if not np.all(np.isnan(discarded)):
+        axes[1].plot(rounds, discarded, "x", color="tab:red", ms=8, label="discarded (rounds=best)")
+        axes[1].legend(fontsize=7)
     ax = axes[2]
     last = history[-1]
     ks = sorted(int(k.split("_k")[1]) for k in last if k.startswith("rssm/rssm_error_k"))
@@ -153,7 +160,10 @@ def save_rungs_figure(history: list[dict], path: Path, *, logger=None, step: int
     ax.set_xlabel("k (open-loop steps; 0: the first posterior decoded)")
     ax.set_title("3 RSSM: k-step embedding MSE", fontsize=9)
     ax.legend(fontsize=7)
-    _rank_panel(axes[3], rounds, {"train goals": get("reward/spearman_train"), "test goals": get("reward/spearman_test")},
+    # within one goal: how the head ranks states for a fixed goal, which is what a planner asks of it
+    _rank_panel(axes[3], rounds, {"train goals": get("reward/spearman_train"), "test goals": get("reward/spearman_test"),
+                                  "train, within a goal": get("reward/spearman_within_goal_train"),
+                                  "test, within a goal": get("reward/spearman_within_goal_test")},
                 "uninformed", "4 reward head: Spearman(r^, -cost)")
     ax = axes[4]
     for split, marker in (("train", "o"), ("test", "s")):
@@ -161,8 +171,10 @@ def save_rungs_figure(history: list[dict], path: Path, *, logger=None, step: int
         ax.plot(rounds, get(f"planner/noop_cost_{split}"), f"{marker}--", color="gray", label=f"No-op, {split}")
     ax.set_title("5 closed loop: final cost", fontsize=9)
     ax.legend(fontsize=7)
+    used = get("representation/round")
+    labels = [str(r) if np.isnan(u) or int(u) == r else f"{r} ({int(u)})" for r, u in zip(rounds, used, strict=True)]
     for i, ax in enumerate(axes):
         if i != 2:
-            ax.set_xticks(rounds)
+            ax.set_xticks(rounds, labels)
         ax.set_xlabel(ax.get_xlabel() or "round")
     return save_figure(fig, path, "figures/rungs", logger=logger, step=step)
