@@ -34,6 +34,7 @@ from deformnet_rl.objectives.nerf_loss import object_mask, validate_views
 __all__ = [
     "nerf_diagnostics",
     "encoder_diagnostics",
+    "encoder_rank_difference",
     "dynamics_diagnostics",
     "one_step_error_norm",
     "reward_diagnostics",
@@ -149,15 +150,63 @@ def encoder_diagnostics(encoder, point_cloud, particles, *, latent: str = "defor
     """
     B = point_cloud.shape[0]
     _need(B, "encoder_diagnostics", 3)
-    was = encoder.training
-    encoder.eval()
-    embedding, e_d, _ = encoder(point_cloud)
-    encoder.train(was)
-    z = (e_d if latent == "deformation" else embedding).double()
-    dist = torch.cdist(z, z).numpy()
+    dist = _embedding_distances(encoder, point_cloud, latent)
     cd = pairwise_chamfer(particles, particles)
     iu = np.triu_indices(B, k=1)
     return {"embedding_cd_spearman": _spearman(dist[iu], cd[iu]), "pairs": int(iu[0].size)}
+
+
+def _embedding_distances(encoder, point_cloud, latent: str) -> np.ndarray:
+    was = encoder.training
+    encoder.eval()
+    with torch.no_grad():
+        embedding, e_d, _ = encoder(point_cloud)
+    encoder.train(was)
+    z = (e_d if latent == "deformation" else embedding).double()
+    return torch.cdist(z, z).numpy()
+
+
+def encoder_rank_difference(encoder_a, encoder_b, point_cloud, particles, *, latent: str = "deformation",
+                            samples: int = 2000, seed: int = 0) -> dict[str, float]:
+    """Is encoder B's ranking of states by true CD better than encoder A's, beyond the held-out set's noise?
+
+    Both encoders embed the same held-out states; each one's :func:`encoder_diagnostics` correlation is computed
+    on the same pairs, and the difference ``rho_b - rho_a`` gets a paired 95% bootstrap interval over states
+    (states drawn with replacement, every pair of two different draws of different states counted). This is
+    the comparison ``representation.rounds=best`` makes between two rounds, with its noise: the held-out set
+    is small (2 trajectories of 6 states give 66 pairs), and pairs that share a state are not independent,
+    so the states, not the pairs, are resampled.
+
+    Args:
+        encoder_a, encoder_b: ``cloud (B, N, 6) -> (embedding, e_d, e_a)``.
+        point_cloud: ``(B, N, 6)`` held-out clouds; particles: ``(B, P, 3)`` their true particles.
+        samples: bootstrap resamples; seed: their generator's seed.
+
+    Returns:
+        ``rho_a``, ``rho_b``, ``difference`` (``rho_b - rho_a``), its ``low`` and ``high`` 2.5/97.5
+        percentiles, and ``states``.
+    """
+    B = point_cloud.shape[0]
+    _need(B, "encoder_rank_difference", 4)
+    if samples < 100:
+        raise ValueError(f"encoder_rank_difference: samples={samples}: use at least 100 resamples")
+    dist_a = _embedding_distances(encoder_a, point_cloud, latent)
+    dist_b = _embedding_distances(encoder_b, point_cloud, latent)
+    cd = pairwise_chamfer(particles, particles)
+    iu = np.triu_indices(B, k=1)
+    rho_a, rho_b = _spearman(dist_a[iu], cd[iu]), _spearman(dist_b[iu], cd[iu])
+    rng = np.random.default_rng(seed)
+    diffs = np.empty(samples)
+    for n in range(samples):
+        draw = rng.integers(0, B, B)
+        i, j = np.triu_indices(B, k=1)
+        i, j = draw[i], draw[j]
+        keep = i != j  # a state paired with itself has distance 0 under every encoder
+        i, j = i[keep], j[keep]
+        diffs[n] = _spearman(dist_b[i, j], cd[i, j]) - _spearman(dist_a[i, j], cd[i, j])
+    low, high = np.percentile(diffs, [2.5, 97.5])
+    return {"rho_a": rho_a, "rho_b": rho_b, "difference": rho_b - rho_a, "low": float(low), "high": float(high),
+            "states": int(B)}
 
 
 @torch.no_grad()

@@ -11,6 +11,7 @@ from deformnet_rl.cameras import intrinsics_from_fov, look_at
 from deformnet_rl.diagnostics import (
     dynamics_diagnostics,
     encoder_diagnostics,
+    encoder_rank_difference,
     nerf_diagnostics,
     one_step_error_norm,
     pairwise_chamfer,
@@ -307,6 +308,25 @@ def test_diagnostics_measure_each_rung_against_its_baseline():
     assert encoder_diagnostics(exact, clouds, particles)["embedding_cd_spearman"] > 0.9
     with pytest.raises(ValueError, match="at least 3"):
         encoder_diagnostics(exact, clouds[:2], particles[:2])
+    # two encoders on the same states: the paired difference of their rho, with a bootstrap interval over states
+    offsets = torch.linspace(0, 0.05, 12)
+    particles = torch.rand(1, 30, 3).expand(12, -1, -1) + offsets[:, None, None]
+    clouds = torch.cat([particles, torch.zeros(12, 30, 3)], -1)
+    noise = torch.randn(12, 3, generator=torch.Generator().manual_seed(0))
+    blind = lambda pc: (noise, noise, noise[:, :1])  # noqa: E731 - ignores the shape
+    blind.eval = blind.train = lambda *a: None
+    blind.training = False
+    same = encoder_rank_difference(exact, exact, clouds, particles, samples=200)
+    assert same["difference"] == same["low"] == same["high"] == 0.0 and same["states"] == 12
+    better = encoder_rank_difference(blind, exact, clouds, particles, samples=500)
+    assert better["rho_b"] > 0.9 > better["rho_a"]
+    assert 0 < better["low"] <= better["difference"] <= better["high"]
+    worse = encoder_rank_difference(exact, blind, clouds, particles, samples=500)
+    assert worse["high"] < 0 and worse["difference"] == pytest.approx(-better["difference"])
+    with pytest.raises(ValueError, match="at least 4"):
+        encoder_rank_difference(exact, blind, clouds[:3], particles[:3])
+    with pytest.raises(ValueError, match="at least 100 resamples"):
+        encoder_rank_difference(exact, blind, clouds, particles, samples=10)
     wm = _wm()
     dyn = dynamics_diagnostics(wm, torch.randn(3, 4, 6), torch.rand(3, 3, 2))
     assert {"rssm_error_k1", "copy_error_k3", "rssm_over_copy"} <= set(dyn)

@@ -470,7 +470,9 @@ def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dyn
     progress = state["progress"]
     assert progress["round"] == 3 and progress["rep_frozen_at"] == 1
     assert progress["rep_best"] == {"round": 1, "rho": 0.7, "rep_updates": 12}
-    assert progress["rep_discarded"] == {"round": 2, "rho": 0.6, "rep_updates": 18}
+    discarded = dict(progress["rep_discarded"])
+    vs_best = discarded.pop("vs_best")
+    assert discarded == {"round": 2, "rho": 0.6, "rep_updates": 18}
     assert progress["rep_updates"] == 12 and progress["dyn_updates"] == 3 * 6 + 6 and progress["dyn_refit"] == 6
     for name in ("encoder", "renderer"):  # the final model is round 1's representation
         for key, value in state["rep_best_state"][name].items():
@@ -483,6 +485,17 @@ def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dyn
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert [r["representation/round"] for r in metrics["diagnostics"]] == [0.0, 1.0, 1.0]
     assert (tmp_path / "diagnostics.png").stat().st_size > 10_000  # with the discarded rho and "2 (1)" on its axis
+    # each round after the first is compared with the best round on the same held-out states, with the noise
+    diag = state["diagnostics"]
+    assert "encoder/rho_minus_best" not in diag[0]
+    for r in diag[1:]:  # round 1 against round 0; round 2's (discarded) encoder against round 1's
+        assert r["encoder/rho_minus_best_low"] <= r["encoder/rho_minus_best"] <= r["encoder/rho_minus_best_high"]
+    assert vs_best["encoder/rho_minus_best"] == diag[2]["encoder/rho_minus_best"]
+    script = Path(__file__).parents[1] / "scripts" / "compare_encoders.py"
+    done = subprocess.run([sys.executable, str(script), f"{tmp_path / 'checkpoint.pt'}:best",
+                           str(tmp_path / "checkpoint.pt")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "rho A" in done.stdout and "B - A +0.000 [+0.000, +0.000]" in done.stdout  # round 1's encoder, twice
 
 
 def test_representation_rounds_freezes_the_encoder_after_that_many_rounds(tmp_path):

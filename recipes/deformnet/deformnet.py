@@ -11,6 +11,7 @@ import math
 import pickle
 import resource
 import time
+from copy import deepcopy
 from pathlib import Path
 
 import hydra
@@ -57,6 +58,7 @@ from deformnet_recipes.deformnet.evaluation import (
 from deformnet_recipes.deformnet.rungs import (
     collect_heldout,
     goal_set,
+    heldout_states,
     measure_rungs,
     save_rungs_figure,
     true_costs,
@@ -68,7 +70,7 @@ from deformnet_rl.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from deformnet_rl.diagnostics import pairwise_chamfer, pairwise_soft_iou
+from deformnet_rl.diagnostics import encoder_rank_difference, pairwise_chamfer, pairwise_soft_iou
 from deformnet_rl.distributed import DistributedContext
 from deformnet_rl.metrics import chamfer_distance, soft_iou
 from deformnet_rl.relabeling import GoalRelabeler
@@ -436,6 +438,14 @@ def main(cfg: DictConfig) -> dict:
         start = float(np.mean([cost_of(r, cfg.task.metrics)[1] for r in noop_episodes(rows)]))
         return final, start
 
+    def rho_against_best(round_: int) -> dict[str, float]:
+        best_encoder = deepcopy(encoder)
+        best_encoder.load_state_dict(best_state["encoder"])
+        states, particles = heldout_states(heldout)
+        r = encoder_rank_difference(best_encoder, encoder, states, particles, seed=cfg.seed + round_)
+        return {"encoder/rho_minus_best": r["difference"], "encoder/rho_minus_best_low": r["low"],
+                "encoder/rho_minus_best_high": r["high"]}
+
     def measure_round(round_: int) -> None:
         """Rank 0, after a round's training: the model figure and (once per round) the diagnostics rungs."""
         save_model_figures(out / f"model_round{round_}.png", encoder, renderer, world_model, sequences.storage,
@@ -450,6 +460,11 @@ def main(cfg: DictConfig) -> dict:
                 discarded = progress["rep_discarded"]
                 if discarded is not None and discarded["round"] == round_:
                     rung["encoder/embedding_cd_spearman_discarded"] = discarded["rho"]
+                    rung.update(discarded.get("vs_best", {}))
+                elif frozen_at is None and best_state is not None:
+                    # the comparison the decision below makes, with the held-out set's noise: this round's rho
+                    # minus the best round's on the same states, and its paired 95% bootstrap interval
+                    rung.update(rho_against_best(round_))
             rungs_history.append(rung)
             log_scalars(logger, {f"diagnostics/{k}": v for k, v in rung.items()}, progress["rep_updates"])
             save_rungs_figure(rungs_history, out / "diagnostics.png", logger=logger, step=progress["rep_updates"])
@@ -554,14 +569,19 @@ def main(cfg: DictConfig) -> dict:
             # from now on, and this round's dynamics updates once more on its embeddings (then re-measured)
             encoder.load_state_dict(best_state["encoder"])
             renderer.load_state_dict(best_state["renderer"])
-            progress["rep_discarded"] = {"round": round_, "rho": rho, "rep_updates": progress["rep_updates"]}
+            measured = rungs_history[round_] if main_rank else {}
+            progress["rep_discarded"] = {"round": round_, "rho": rho, "rep_updates": progress["rep_updates"],
+                                         "vs_best": {k: v for k, v in measured.items() if "rho_minus_best" in k}}
             progress["rep_frozen_at"] = best["round"]
             progress["rep_updates"] = best["rep_updates"]
             progress["dyn_refit"] += cfg.dynamics.updates
             if main_rank:
                 rungs_history.pop()
+                vs = progress["rep_discarded"]["vs_best"]
+                noise = (f" ({vs['encoder/rho_minus_best']:+.3f} [{vs['encoder/rho_minus_best_low']:+.3f}, "
+                         f"{vs['encoder/rho_minus_best_high']:+.3f}] on the same held-out states)") if vs else ""
                 print(f"representation.rounds=best: round {round_}'s encoder rho {rho:.3f} < round {best['round']}'s "
-                      f"{best['rho']:.3f}: back to round {best['round']}'s encoder and NeRF, frozen from now on; "
+                      f"{best['rho']:.3f}{noise}: back to round {best['round']}'s encoder and NeRF, frozen from now on; "
                       f"the dynamics re-fit to them ({cfg.dynamics.updates} updates) and the round is measured "
                       "again")
             periodic_checkpoint.force()

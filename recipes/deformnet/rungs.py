@@ -75,6 +75,14 @@ def true_costs(env, heldout: TensorDict, goals: dict) -> np.ndarray:
 
 
 @torch.no_grad()
+def heldout_states(heldout: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every state of the held-out trajectories, in order: clouds ``(B (T+1), N, 6)``, particles ``(B (T+1), P, 3)``."""
+    B, T = heldout.batch_size
+    clouds = torch.cat([heldout["point_cloud"][:, :1], heldout["next", "point_cloud"]], dim=1)  # (B, T+1)
+    particles = torch.cat([heldout["particles"][:, :1], heldout["next", "particles"]], dim=1)
+    return clouds.reshape(B * (T + 1), *clouds.shape[2:]), particles.reshape(B * (T + 1), *particles.shape[2:])
+
+
 def measure_rungs(cfg, encoder, renderer, world_model, heldout: TensorDict, goals: dict, costs: dict,
                   closed_loop=None) -> dict[str, float]:
     """Every rung's figure on held-out data (see the module docstring); flat ``{"rung/name": value}``.
@@ -93,13 +101,11 @@ def measure_rungs(cfg, encoder, renderer, world_model, heldout: TensorDict, goal
     nerf = nerf_diagnostics(encoder, renderer, frames["point_cloud"], frames["rgb"], frames["depth"],
                             frames["intrinsics"], frames["extrinsics"], [list(b) for b in cfg.env.bounds])
     out.update({f"nerf/{k}": v for k, v in nerf.items()})
-    clouds = torch.cat([heldout["point_cloud"][:, :1], heldout["next", "point_cloud"]], dim=1)  # (B, T+1)
-    particles = torch.cat([heldout["particles"][:, :1], heldout["next", "particles"]], dim=1)
-    enc = encoder_diagnostics(encoder, clouds.reshape(B * (T + 1), *clouds.shape[2:]),
-                              particles.reshape(B * (T + 1), *particles.shape[2:]))
+    states, particles = heldout_states(heldout)
+    enc = encoder_diagnostics(encoder, states, particles)
     out["encoder/embedding_cd_spearman"] = enc["embedding_cd_spearman"]
     encoder.eval()
-    embeddings = encoder(clouds.reshape(B * (T + 1), *clouds.shape[2:]))[0].reshape(B, T + 1, -1)
+    embeddings = encoder(states)[0].reshape(B, T + 1, -1)
     dyn = dynamics_diagnostics(world_model, embeddings, heldout["action"])
     out.update({f"rssm/{k}": v for k, v in dyn.items()})
     for split, goal in goals.items():
