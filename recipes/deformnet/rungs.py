@@ -74,7 +74,6 @@ def true_costs(env, heldout: TensorDict, goals: dict) -> np.ndarray:
     return out
 
 
-@torch.no_grad()
 def heldout_states(heldout: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
     """Every state of the held-out trajectories, in order: clouds ``(B (T+1), N, 6)``, particles ``(B (T+1), P, 3)``."""
     B, T = heldout.batch_size
@@ -83,6 +82,7 @@ def heldout_states(heldout: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
     return clouds.reshape(B * (T + 1), *clouds.shape[2:]), particles.reshape(B * (T + 1), *particles.shape[2:])
 
 
+@torch.no_grad()
 def measure_rungs(cfg, encoder, renderer, world_model, heldout: TensorDict, goals: dict, costs: dict,
                   closed_loop=None) -> dict[str, float]:
     """Every rung's figure on held-out data (see the module docstring); flat ``{"rung/name": value}``.
