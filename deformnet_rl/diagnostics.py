@@ -35,6 +35,7 @@ __all__ = [
     "nerf_diagnostics",
     "encoder_diagnostics",
     "encoder_rank_difference",
+    "goal_distance_diagnostics",
     "dynamics_diagnostics",
     "one_step_error_norm",
     "reward_diagnostics",
@@ -207,6 +208,37 @@ def encoder_rank_difference(encoder_a, encoder_b, point_cloud, particles, *, lat
     low, high = np.percentile(diffs, [2.5, 97.5])
     return {"rho_a": rho_a, "rho_b": rho_b, "difference": rho_b - rho_a, "low": float(low), "high": float(high),
             "states": int(B)}
+
+
+def goal_distance_diagnostics(embeddings, goal_embeddings, true_costs) -> dict[str, float]:
+    """Does the distance to a goal's embedding rank states by their true cost to that goal?
+
+    This is the planner's own objective (``objective="embedding_distance"``: a step's reward is
+    ``-|e - e_g|``), read on observed states, so no model error enters: what it ranks wrongly here, no
+    dynamics model can plan right.
+
+    Args:
+        embeddings: ``(S, E)`` embeddings of held-out states; goal_embeddings: ``(G, E)``.
+        true_costs: ``(S, G)`` the task's true cost of each state against each goal.
+
+    Returns:
+        ``goal_spearman`` (of ``-distance`` with ``-cost`` over all (state, goal) pairs; baseline 0),
+        ``goal_spearman_within_goal`` (the mean over goals of the correlation across states) and ``pairs``.
+    """
+    z = torch.as_tensor(embeddings).double()
+    g = torch.as_tensor(goal_embeddings).double()
+    costs = np.asarray(true_costs, dtype=np.float64)
+    if z.ndim != 2 or g.ndim != 2 or z.shape[1] != g.shape[1]:
+        raise ValueError(f"goal_distance_diagnostics: expected embeddings (S, E) and goal_embeddings (G, E), got "
+                         f"{tuple(z.shape)} and {tuple(g.shape)}")
+    if costs.shape != (z.shape[0], g.shape[0]):
+        raise ValueError(f"goal_distance_diagnostics: true_costs: expected shape {(z.shape[0], g.shape[0])}, got "
+                         f"{costs.shape}")
+    _need(z.shape[0], "goal_distance_diagnostics", 3)
+    distance = torch.cdist(z, g).numpy()  # (S, G)
+    within = [_spearman(-distance[:, k], -costs[:, k]) for k in range(costs.shape[1])]
+    return {"goal_spearman": _spearman(-distance.ravel(), -costs.ravel()),
+            "goal_spearman_within_goal": float(np.mean(within)), "pairs": int(costs.size)}
 
 
 @torch.no_grad()

@@ -12,6 +12,7 @@ from deformnet_rl.diagnostics import (
     dynamics_diagnostics,
     encoder_diagnostics,
     encoder_rank_difference,
+    goal_distance_diagnostics,
     nerf_diagnostics,
     one_step_error_norm,
     pairwise_chamfer,
@@ -327,6 +328,18 @@ def test_diagnostics_measure_each_rung_against_its_baseline():
         encoder_rank_difference(exact, blind, clouds[:3], particles[:3])
     with pytest.raises(ValueError, match="at least 100 resamples"):
         encoder_rank_difference(exact, blind, clouds, particles, samples=10)
+    # the planner's objective on observed states: distance to the goal's embedding against the true cost
+    gen = torch.Generator().manual_seed(0)
+    states, goals = torch.rand(20, 3, generator=gen), torch.rand(4, 3, generator=gen)
+    cost = torch.cdist(states, goals).numpy() ** 2  # any increasing function of the distance ranks the same
+    near = goal_distance_diagnostics(states, goals, cost)
+    assert near["goal_spearman_within_goal"] == pytest.approx(1.0) and near["pairs"] == 80
+    assert goal_distance_diagnostics(states, goals, -cost)["goal_spearman_within_goal"] == pytest.approx(-1.0)
+    assert abs(goal_distance_diagnostics(torch.rand(20, 3, generator=gen), goals, cost)["goal_spearman"]) < 0.5
+    with pytest.raises(ValueError, match=r"true_costs: expected shape \(20, 4\)"):
+        goal_distance_diagnostics(states, goals, cost[:, :3])
+    with pytest.raises(ValueError, match="expected embeddings"):
+        goal_distance_diagnostics(states, torch.rand(4, 2), cost)
     wm = _wm()
     dyn = dynamics_diagnostics(wm, torch.randn(3, 4, 6), torch.rand(3, 3, 2))
     assert {"rssm_error_k1", "copy_error_k3", "rssm_over_copy"} <= set(dyn)

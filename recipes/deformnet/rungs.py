@@ -20,11 +20,12 @@ from deformnet_recipes.deformnet.evaluation import save_figure
 from deformnet_rl.diagnostics import (
     dynamics_diagnostics,
     encoder_diagnostics,
+    goal_distance_diagnostics,
     nerf_diagnostics,
     reward_diagnostics,
 )
 
-__all__ = ["collect_heldout", "goal_set", "measure_rungs", "save_rungs_figure"]
+__all__ = ["collect_heldout", "goal_set", "heldout_states", "measure_rungs", "save_rungs_figure"]
 
 _HELDOUT_KEYS = ("point_cloud", "rgb", "depth", "intrinsics", "extrinsics", "particles")
 
@@ -110,6 +111,11 @@ def measure_rungs(cfg, encoder, renderer, world_model, heldout: TensorDict, goal
     out.update({f"rssm/{k}": v for k, v in dyn.items()})
     for split, goal in goals.items():
         goal_embeddings = encoder(goal["point_cloud"])[0]
+        # the planner's objective on observed states: does the distance to the goal's embedding rank them?
+        near = goal_distance_diagnostics(embeddings[:, 1:].reshape(B * T, -1), goal_embeddings,
+                                         costs[split].reshape(B * T, -1))
+        out[f"encoder/goal_spearman_{split}"] = near["goal_spearman"]
+        out[f"encoder/goal_spearman_within_goal_{split}"] = near["goal_spearman_within_goal"]
         rew = reward_diagnostics(world_model, embeddings, heldout["action"], goal_embeddings, costs[split])
         out[f"reward/spearman_{split}"] = rew["reward_spearman"]
         out[f"reward/spearman_within_goal_{split}"] = rew["reward_spearman_within_goal"]
@@ -151,8 +157,10 @@ def save_rungs_figure(history: list[dict], path: Path, *, logger=None, step: int
     ax.legend(fontsize=7, loc="lower left"), ax2.legend(fontsize=7, loc="lower right")
     # representation.rounds=best: the rho of a round's representation that was discarded (x), and the round each
     # model's encoder comes from on the x axis ("2 (1)": round 2 uses round 1's encoder and NeRF)
-    _rank_panel(axes[1], rounds, {"encoder": get("encoder/embedding_cd_spearman")}, "shape-blind",
-                "2 encoder: Spearman(|e_d - e_d'|, CD)")
+    _rank_panel(axes[1], rounds, {"pairs of states": get("encoder/embedding_cd_spearman"),
+                                  "to a train goal": get("encoder/goal_spearman_within_goal_train"),
+                                  "to a test goal": get("encoder/goal_spearman_within_goal_test")}, "shape-blind",
+                "2 encoder: Spearman(|e_d - e_d'|, CD); (-|e - e_g|, -cost)")
     discarded = get("encoder/embedding_cd_spearman_discarded")
     if not np.all(np.isnan(discarded)):
         axes[1].plot(rounds, discarded, "x", color="tab:red", ms=8, label="discarded (rounds=best)")
