@@ -449,22 +449,25 @@ def test_the_stop_gate_with_the_ensemble_model_is_a_clear_error(tmp_path):
         make_policy(cfg, encoder, make_world_model(cfg, encoder, env), env)
 
 
-def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dynamics(tmp_path, monkeypatch):
-    """representation.rounds=best: round 2's encoder ranks the held-out states worse than round 1's, so the
-    encoder and NeRF go back to round 1's weights and stay frozen, the dynamics train the round's updates once
-    more on them, and round 2 is measured again."""
+@pytest.mark.parametrize("best_by, figure", [("embedding_cd", "encoder/embedding_cd_spearman"),
+                                          ("goal_train", "encoder/goal_spearman_within_goal_train")])
+def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dynamics(tmp_path, monkeypatch,
+                                                                                      best_by, figure):
+    """representation.rounds=best: round 2's encoder ranks the held-out states worse than round 1's (by the
+    figure ``representation.best_by`` names), so the encoder and NeRF go back to round 1's weights and stay frozen,
+    the dynamics train the round's updates once more on them, and round 2 is measured again."""
     real = deformnet.measure_rungs
     rhos = iter([0.5, 0.7, 0.6, 0.1])  # rounds 0, 1, 2, then round 2 measured again (frozen: not compared)
 
     def measure(*args, **kwargs):
         rung = real(*args, **kwargs)
-        rung["encoder/embedding_cd_spearman"] = next(rhos)
+        rung[figure] = next(rhos)
         return rung
 
     monkeypatch.setattr(deformnet, "measure_rungs", measure)
-    cfg = _cfg(tmp_path, ["representation.rounds=best", "collect.rounds=2", "evaluation.episodes=1",
-                          "evaluation.compare_random=false", "evaluation.compare_oracle=false",
-                          "diagnostics.planner_episodes=0"])
+    cfg = _cfg(tmp_path, ["representation.rounds=best", f"representation.best_by={best_by}", "collect.rounds=2",
+                          "evaluation.episodes=1", "evaluation.compare_random=false",
+                          "evaluation.compare_oracle=false", "diagnostics.planner_episodes=0"])
     deformnet.main(cfg)
     assert next(rhos, None) is None  # measured four times
     state = load_checkpoint(tmp_path / "checkpoint.pt")
@@ -482,13 +485,16 @@ def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dyn
             assert torch.equal(state[name][key], value), (name, key)
     rounds = [r.get("representation/round") for r in state["diagnostics"]]
     assert rounds == [0.0, 1.0, 1.0]
-    assert state["diagnostics"][2]["encoder/embedding_cd_spearman_discarded"] == 0.6
+    assert state["diagnostics"][2][f"{figure}_discarded"] == 0.6  # the compared figure of the discarded round
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert [r["representation/round"] for r in metrics["diagnostics"]] == [0.0, 1.0, 1.0]
     assert (tmp_path / "diagnostics.png").stat().st_size > 10_000  # with the discarded rho and "2 (1)" on its axis
     # each round after the first is compared with the best round on the same held-out states, with the noise
     diag = state["diagnostics"]
     assert "encoder/rho_minus_best" not in diag[0]
+    if best_by != "embedding_cd":  # the paired interval is of the encoder rho only
+        assert not any("rho_minus_best" in k for r in diag for k in r) and vs_best == {}
+        return
     for r in diag[1:]:  # round 1 against round 0; round 2's (discarded) encoder against round 1's
         assert r["encoder/rho_minus_best_low"] <= r["encoder/rho_minus_best"] <= r["encoder/rho_minus_best_high"]
     assert vs_best["encoder/rho_minus_best"] == diag[2]["encoder/rho_minus_best"]

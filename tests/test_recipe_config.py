@@ -231,6 +231,11 @@ def test_representation_rounds_is_null_or_a_positive_integer():
         validate_config(_compose(["representation.rounds=best", "diagnostics.enabled=false"]))
     with pytest.raises(ValueError, match="representation.rounds: expected .* got 'first'"):
         validate_config(_compose(["representation.rounds=first"]))
+    assert _compose(["preset=cpu_long"]).representation.best_by == "embedding_cd"  # what was measured
+    validate_config(_compose(["representation.rounds=best", "representation.best_by=goal_train"]))
+    with pytest.raises(ValueError, match=r"representation.best_by: expected one of \['embedding_cd', 'goal_train'\], "
+                                         "got 'psnr'"):
+        validate_config(_compose(["representation.best_by=psnr"]))
 
 
 def test_each_collector_worker_plans_with_its_own_seed(monkeypatch):

@@ -70,6 +70,9 @@ representation:
                              # later rounds train the dynamics on the frozen encoder (Sec. III-C's "then we freeze").
                              # best: every round until the held-out encoder rho (diagnostics) falls below an earlier
                              # round's; then that round's encoder and NeRF come back, frozen, and the dynamics re-fit
+  best_by: embedding_cd      # what rounds=best compares: embedding_cd (the encoder rho over pairs of held-out states) |
+                             # goal_train (how the distance to each train goal's embedding ranks the held-out states
+                             # by their true cost to it, the planner's objective; encoder/goal_spearman_within_goal_train)
   batch_size: 4              # observations per step
   num_rays: 512              # random rays per observation across all views
   lr: 5.0e-4

@@ -24,6 +24,7 @@ from torchrl.envs import TransformedEnv
 from tqdm.auto import tqdm
 
 from deformnet_recipes.deformnet.deformnet_utils import (
+    BEST_BY,
     UNSTORED_KEYS,
     check_ray_backend,
     clone_state,
@@ -296,6 +297,7 @@ def main(cfg: DictConfig) -> dict:
                 # representation.rounds=best: the best round so far, the round it froze at, extra dynamics updates
                 "rep_best": None, "rep_frozen_at": None, "rep_discarded": None, "dyn_refit": 0}
     keep_best = cfg.representation.rounds == "best"
+    best_key = BEST_BY[cfg.representation.best_by]  # the diagnostics figure rounds=best compares
     best_state: dict | None = None  # the best round's encoder and NeRF weights (representation.rounds=best)
 
     buffer_dir = out / "buffer"
@@ -459,9 +461,9 @@ def main(cfg: DictConfig) -> dict:
                 rung["representation/round"] = float(round_ if frozen_at is None else frozen_at)
                 discarded = progress["rep_discarded"]
                 if discarded is not None and discarded["round"] == round_:
-                    rung["encoder/embedding_cd_spearman_discarded"] = discarded["rho"]
+                    rung[f"{best_key}_discarded"] = discarded["rho"]  # the compared figure of the discarded round
                     rung.update(discarded.get("vs_best", {}))
-                elif frozen_at is None and best_state is not None:
+                elif frozen_at is None and best_state is not None and cfg.representation.best_by == "embedding_cd":
                     # the comparison the decision below makes, with the held-out set's noise: this round's rho
                     # minus the best round's on the same states, and its paired 95% bootstrap interval
                     rung.update(rho_against_best(round_))
@@ -559,7 +561,7 @@ def main(cfg: DictConfig) -> dict:
                 break
             # rank 0 alone measured the held-out rho; every rank takes the same decision from it and keeps (or
             # restores) its own copy of the best round's weights, which DDP kept equal on all ranks
-            rho = ranks.broadcast(rungs_history[round_]["encoder/embedding_cd_spearman"] if main_rank else None)
+            rho = ranks.broadcast(rungs_history[round_][best_key] if main_rank else None)
             best = progress["rep_best"]
             if is_better_representation(rho, best):  # the best so far: remember it, go on training it
                 progress["rep_best"] = {"round": round_, "rho": rho, "rep_updates": progress["rep_updates"]}
@@ -580,7 +582,7 @@ def main(cfg: DictConfig) -> dict:
                 vs = progress["rep_discarded"]["vs_best"]
                 noise = (f" ({vs['encoder/rho_minus_best']:+.3f} [{vs['encoder/rho_minus_best_low']:+.3f}, "
                          f"{vs['encoder/rho_minus_best_high']:+.3f}] on the same held-out states)") if vs else ""
-                print(f"representation.rounds=best: round {round_}'s encoder rho {rho:.3f} < round {best['round']}'s "
+                print(f"representation.rounds=best: round {round_}'s {best_key} {rho:.3f} < round {best['round']}'s "
                       f"{best['rho']:.3f}{noise}: back to round {best['round']}'s encoder and NeRF, frozen from now on; "
                       f"the dynamics re-fit to them ({cfg.dynamics.updates} updates) and the round is measured "
                       "again")

@@ -183,6 +183,9 @@ def validate_config(cfg: DictConfig) -> None:
         raise ValueError(f"distributed.timeout_s: expected a positive number of seconds, got {timeout!r}")
     planner_seed(cfg)  # a bad planning.seed stops here, before any collection
     rep_rounds = cfg.representation.rounds
+    if cfg.representation.best_by not in BEST_BY:
+        raise ValueError(f"representation.best_by: expected one of {sorted(BEST_BY)}, got "
+                         f"{cfg.representation.best_by!r}")
     if rep_rounds == "best":
         if not cfg.diagnostics.enabled:
             raise ValueError("representation.rounds=best keeps the round whose encoder ranks the held-out states best, "
@@ -496,6 +499,10 @@ def representation_target(cfg: DictConfig, round_: int, progress: dict) -> int:
         rounds = None if frozen_at is None else frozen_at + 1
     done = round_ + 1 if rounds is None else min(round_ + 1, rounds)
     return done * cfg.representation.updates
+
+
+# representation.best_by: the diagnostics key that representation.rounds=best compares between rounds
+BEST_BY = {"embedding_cd": "encoder/embedding_cd_spearman", "goal_train": "encoder/goal_spearman_within_goal_train"}
 
 
 def is_better_representation(rho: float, best: dict | None) -> bool:

@@ -161,10 +161,11 @@ def save_rungs_figure(history: list[dict], path: Path, *, logger=None, step: int
                                   "to a train goal": get("encoder/goal_spearman_within_goal_train"),
                                   "to a test goal": get("encoder/goal_spearman_within_goal_test")}, "shape-blind",
                 "2 encoder: Spearman(|e_d - e_d'|, CD); (-|e - e_g|, -cost)")
-    discarded = get("encoder/embedding_cd_spearman_discarded")
-    if not np.all(np.isnan(discarded)):
-        axes[1].plot(rounds, discarded, "x", color="tab:red", ms=8, label="discarded (rounds=best)")
-        axes[1].legend(fontsize=7)
+    for key in ("encoder/embedding_cd_spearman_discarded", "encoder/goal_spearman_within_goal_train_discarded"):
+        discarded = get(key)
+        if not np.all(np.isnan(discarded)):
+            axes[1].plot(rounds, discarded, "x", color="tab:red", ms=8, label="discarded (rounds=best)")
+            axes[1].legend(fontsize=7)
     ax = axes[2]
     last = history[-1]
     ks = sorted(int(k.split("_k")[1]) for k in last if k.startswith("rssm/rssm_error_k"))
