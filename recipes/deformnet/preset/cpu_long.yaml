@@ -18,7 +18,8 @@ representation:
   # back to the round whose encoder ranks the held-out states best, frozen, when a later round ranks them worse: it
   # passed a rule fixed beforehand on six models' train goals (mean 0.96x -> 0.84x the No-op cost, none worse beyond
   # noise); on the test goals it helped Pinch (1.00x -> 0.60x, 0.94x -> 0.50x) and cost Push (1.14x -> 1.67x) and
-  # Poke (0.82x -> 1.01x) (docs/learning.md, "Choosing the round by the encoder's rho")
+  # Poke (0.82x -> 1.01x) (docs/learning.md, "Choosing the round by the encoder's rho"); at seed 1 a second rule fixed
+  # beforehand kept it (train mean over eight pairs 0.94x -> 0.84x; test: Push 1.40x -> 1.05x, Poke 0.92x -> 0.91x)
   rounds: best
 dynamics:
   updates: 1200
