@@ -200,8 +200,7 @@ def encoder_rank_difference(encoder_a, encoder_b, point_cloud, particles, *, lat
     diffs = np.empty(samples)
     for n in range(samples):
         draw = rng.integers(0, B, B)
-        i, j = np.triu_indices(B, k=1)
-        i, j = draw[i], draw[j]
+        i, j = draw[iu[0]], draw[iu[1]]
         keep = i != j  # a state paired with itself has distance 0 under every encoder
         i, j = i[keep], j[keep]
         diffs[n] = _spearman(dist_b[i, j], cd[i, j]) - _spearman(dist_a[i, j], cd[i, j])

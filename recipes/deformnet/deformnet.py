@@ -571,14 +571,13 @@ def main(cfg: DictConfig) -> dict:
             # from now on, and this round's dynamics updates once more on its embeddings (then re-measured)
             encoder.load_state_dict(best_state["encoder"])
             renderer.load_state_dict(best_state["renderer"])
-            measured = rungs_history[round_] if main_rank else {}
+            measured = rungs_history.pop() if main_rank else {}  # this round is measured again below
             progress["rep_discarded"] = {"round": round_, "rho": rho, "rep_updates": progress["rep_updates"],
                                          "vs_best": {k: v for k, v in measured.items() if "rho_minus_best" in k}}
             progress["rep_frozen_at"] = best["round"]
             progress["rep_updates"] = best["rep_updates"]
             progress["dyn_refit"] += cfg.dynamics.updates
             if main_rank:
-                rungs_history.pop()
                 vs = progress["rep_discarded"]["vs_best"]
                 noise = (f" ({vs['encoder/rho_minus_best']:+.3f} [{vs['encoder/rho_minus_best_low']:+.3f}, "
                          f"{vs['encoder/rho_minus_best_high']:+.3f}] on the same held-out states)") if vs else ""
