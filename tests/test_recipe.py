@@ -503,6 +503,12 @@ def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dyn
                            str(tmp_path / "checkpoint.pt")], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "rho A" in done.stdout and "B - A +0.000 [+0.000, +0.000]" in done.stdout  # round 1's encoder, twice
+    for args, message in (([f"{tmp_path / 'checkpoint.pt'}:latest", str(tmp_path / "checkpoint.pt")],
+                           "expected PATH or PATH:best"),
+                          ([str(tmp_path / "checkpoint.pt"), str(tmp_path / "checkpoint.pt"), "--heldout",
+                            str(tmp_path / "none.pt")], "no held-out trajectories at")):
+        bad = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, timeout=120)
+        assert bad.returncode != 0 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr[-500:]
 
 
 def test_representation_rounds_freezes_the_encoder_after_that_many_rounds(tmp_path):
