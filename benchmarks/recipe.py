@@ -16,9 +16,11 @@ import tempfile
 import time
 from pathlib import Path
 
+import torch
 from hydra import compose, initialize_config_module
 
 from deformnet_recipes.deformnet import deformnet
+from nerf import matmul_gflops  # benchmarks/nerf.py: the sgemm its fraction-of-peak figures use
 
 TARGET_S = 15 * 60
 
@@ -28,9 +30,11 @@ def main(argv: list[str]) -> None:
     overrides = ["task=pinch", "preset=cpu", "logger.backend=csv", f"output_dir={out}", *argv]
     with initialize_config_module(config_module="deformnet_recipes.deformnet", version_base="1.3"):
         cfg = compose(config_name="config", overrides=overrides)
+    sgemm_before = matmul_gflops()
     t0 = time.perf_counter()
     deformnet.main(cfg)
     total = time.perf_counter() - t0
+    sgemm_after = matmul_gflops()
     stages = json.loads((out / "metrics.json").read_text())["stages"]
     print(f"\n## recipe stages: task={cfg.task.name} preset={cfg.preset.name} (output {out})\n")
     print("| stage | wall s | share | peak RSS MiB |\n|---|---:|---:|---:|")
@@ -44,6 +48,8 @@ def main(argv: list[str]) -> None:
         print(f"\nMPC step {mpc_step:.2f} s vs random-action step {random_step:.2f} s: x{mpc_step / random_step:.2f} "
               f"(planner {cfg.planner}, {cfg.planning.num_candidates} candidates x {cfg.planning.optim_steps} iterations)")
     print(f"whole run {total / 60:.1f} min = x{total / TARGET_S:.2f} of the 15-minute target")
+    print(f"this machine's float32 sgemm (2048^3): {sgemm_before:.0f} GFLOP/s before the run, {sgemm_after:.0f} after "
+          f"({torch.get_num_threads()} threads)")
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from hydra import compose, initialize_config_module
 from torchrl.envs import Transform
 
 from deformnet_recipes.deformnet import deformnet
+from deformnet_recipes.deformnet.rungs import heldout_states
 from deformnet_rl.checkpoint import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -509,6 +510,24 @@ def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dyn
                             str(tmp_path / "none.pt")], "no held-out trajectories at")):
         bad = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, timeout=120)
         assert bad.returncode != 0 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr[-500:]
+    # a fresh held-out set from seeds the recipe never uses, then the same comparison on it
+    collector = Path(__file__).parents[1] / "scripts" / "collect_heldout.py"
+    fresh = tmp_path / "heldout_9000.pt"
+    made = subprocess.run([sys.executable, str(collector), str(tmp_path / "checkpoint.pt"), "--trajectories", "2",
+                           "--seed", "9000", "--out", str(fresh)], capture_output=True, text=True, timeout=120)
+    assert made.returncode == 0, made.stderr[-2000:]
+    assert "2 trajectories" in made.stdout and "seeds 9000..9001" in made.stdout
+    recipe_states = heldout_states(torch.load(tmp_path / "heldout.pt", weights_only=False))[1]
+    fresh_states = heldout_states(torch.load(fresh, weights_only=False))[1]
+    assert fresh_states.shape == recipe_states.shape  # the tiny config's 2 trajectories, from other seeds
+    assert not torch.equal(fresh_states, recipe_states)
+    done = subprocess.run([sys.executable, str(script), f"{tmp_path / 'checkpoint.pt'}:best",
+                           str(tmp_path / "checkpoint.pt"), "--heldout", str(fresh)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and f"{fresh_states.shape[0]} held-out states" in done.stdout, done.stderr[-2000:]
+    again = subprocess.run([sys.executable, str(collector), str(tmp_path / "checkpoint.pt"), "--out", str(fresh)],
+                           capture_output=True, text=True, timeout=120)
+    assert again.returncode != 0 and "exists" in again.stderr and "Traceback" not in again.stderr
 
 
 def test_representation_rounds_freezes_the_encoder_after_that_many_rounds(tmp_path):
