@@ -18,9 +18,9 @@ from pathlib import Path
 
 import torch
 from hydra import compose, initialize_config_module
+from nerf import matmul_gflops  # benchmarks/nerf.py: the sgemm its fraction-of-peak figures use
 
 from deformnet_recipes.deformnet import deformnet
-from nerf import matmul_gflops  # benchmarks/nerf.py: the sgemm its fraction-of-peak figures use
 
 TARGET_S = 15 * 60
 
