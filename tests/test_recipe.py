@@ -530,6 +530,43 @@ def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dyn
     assert again.returncode != 0 and "exists" in again.stderr and "Traceback" not in again.stderr
 
 
+def test_freeze_on_fall_beyond_noise_trains_on_through_a_fall_inside_the_noise(tmp_path, monkeypatch, capsys):
+    """representation.freeze_on=fall_beyond_noise: round 2's rho is below round 1's but its paired interval reaches
+    zero, so training goes on (round 1 stays the best); round 3 falls beyond the noise, so round 1's encoder and
+    NeRF come back, frozen, the dynamics re-fit and round 3 is measured again."""
+    real = deformnet.measure_rungs
+    rhos = iter([0.5, 0.7, 0.6, 0.4, 0.1])  # rounds 0-3, then round 3 measured again (frozen: not compared)
+    # this round minus the best round's rho on the same states, with its interval: rounds 1, 2 and 3
+    intervals = iter([(0.2, 0.1, 0.3), (-0.1, -0.3, 0.1), (-0.3, -0.5, -0.1)])
+
+    def measure(*args, **kwargs):
+        rung = real(*args, **kwargs)
+        rung["encoder/embedding_cd_spearman"] = next(rhos)
+        return rung
+
+    def difference(*args, **kwargs):
+        d, low, high = next(intervals)
+        return {"difference": d, "low": low, "high": high}
+
+    monkeypatch.setattr(deformnet, "measure_rungs", measure)
+    monkeypatch.setattr(deformnet, "encoder_rank_difference", difference)
+    cfg = _cfg(tmp_path, ["representation.rounds=best", "representation.freeze_on=fall_beyond_noise",
+                          "collect.rounds=3", "evaluation.episodes=1", "evaluation.compare_random=false",
+                          "evaluation.compare_oracle=false", "diagnostics.planner_episodes=0"])
+    deformnet.main(cfg)
+    assert next(rhos, None) is None and next(intervals, None) is None
+    printed = capsys.readouterr().out
+    assert "round 2's encoder/embedding_cd_spearman 0.600 < round 1's 0.700, within the held-out noise" in printed
+    progress = load_checkpoint(tmp_path / "checkpoint.pt")["progress"]
+    assert progress["rep_within_noise"] == [2] and progress["rep_frozen_at"] == 1
+    assert progress["rep_best"] == {"round": 1, "rho": 0.7, "rep_updates": 12}
+    assert progress["rep_discarded"]["round"] == 3 and progress["rep_discarded"]["rep_updates"] == 24
+    assert progress["rep_updates"] == 12 and progress["dyn_refit"] == 6 and progress["dyn_updates"] == 4 * 6 + 6
+    diag = load_checkpoint(tmp_path / "checkpoint.pt")["diagnostics"]
+    assert [r["representation/round"] for r in diag] == [0.0, 1.0, 2.0, 1.0]
+    assert diag[2]["encoder/rho_minus_best_high"] == 0.1 and diag[3]["encoder/rho_minus_best_high"] == -0.1
+
+
 def test_representation_rounds_freezes_the_encoder_after_that_many_rounds(tmp_path):
     """representation.rounds=1: the NeRF and encoder train in the first round only; the dynamics keep training on
     the frozen encoder in the next round."""

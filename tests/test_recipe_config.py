@@ -236,6 +236,14 @@ def test_representation_rounds_is_null_or_a_positive_integer():
     with pytest.raises(ValueError, match=r"representation.best_by: expected one of \['embedding_cd', 'goal_train'\], "
                                          "got 'psnr'"):
         validate_config(_compose(["representation.best_by=psnr"]))
+    assert _compose(["preset=cpu_long"]).representation.freeze_on == "any_fall"  # what was measured
+    validate_config(_compose(["representation.rounds=best", "representation.freeze_on=fall_beyond_noise"]))
+    with pytest.raises(ValueError, match=r"representation.freeze_on: expected one of \['any_fall', "
+                                         r"'fall_beyond_noise'\], got 'never'"):
+        validate_config(_compose(["representation.freeze_on=never"]))
+    with pytest.raises(ValueError, match="freeze_on=fall_beyond_noise reads the paired interval .* "
+                                         "got best_by='goal_train'"):
+        validate_config(_compose(["representation.freeze_on=fall_beyond_noise", "representation.best_by=goal_train"]))
 
 
 def test_each_collector_worker_plans_with_its_own_seed(monkeypatch):

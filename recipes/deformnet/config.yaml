@@ -73,6 +73,10 @@ representation:
   best_by: embedding_cd      # what rounds=best compares: embedding_cd (the encoder rho over pairs of held-out states) |
                              # goal_train (how the distance to each train goal's embedding ranks the held-out states
                              # by their true cost to it, the planner's objective; encoder/goal_spearman_within_goal_train)
+  freeze_on: any_fall        # when rounds=best freezes: any_fall (this round's figure below the best round's, what was
+                             # measured) | fall_beyond_noise (the paired 95% bootstrap interval over held-out states of
+                             # this round's rho minus the best round's lies below zero; a fall inside the noise trains
+                             # on; needs best_by=embedding_cd). See docs/learning.md, "Choosing the round by the encoder's rho"
   batch_size: 4              # observations per step
   num_rays: 512              # random rays per observation across all views
   lr: 5.0e-4

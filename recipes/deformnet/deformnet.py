@@ -28,6 +28,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     UNSTORED_KEYS,
     check_ray_backend,
     clone_state,
+    fall_is_within_noise,
     is_better_representation,
     load_resume_checkpoint,
     log_scalars,
@@ -295,7 +296,8 @@ def main(cfg: DictConfig) -> dict:
     logger = make_logger(cfg, out) if main_rank else None
     progress = {"round": 0, "collected": 0, "next_traj_id": 0, "rep_updates": 0, "dyn_updates": 0,
                 # representation.rounds=best: the best round so far, the round it froze at, extra dynamics updates
-                "rep_best": None, "rep_frozen_at": None, "rep_discarded": None, "dyn_refit": 0}
+                "rep_best": None, "rep_frozen_at": None, "rep_discarded": None, "rep_within_noise": [],
+                "dyn_refit": 0}
     keep_best = cfg.representation.rounds == "best"
     best_key = BEST_BY[cfg.representation.best_by]  # the diagnostics figure rounds=best compares
     best_state: dict | None = None  # the best round's encoder and NeRF weights (representation.rounds=best)
@@ -566,6 +568,14 @@ def main(cfg: DictConfig) -> dict:
             if is_better_representation(rho, best):  # the best so far: remember it, go on training it
                 progress["rep_best"] = {"round": round_, "rho": rho, "rep_updates": progress["rep_updates"]}
                 best_state = {"encoder": clone_state(encoder), "renderer": clone_state(renderer)}
+                break
+            high = ranks.broadcast(rungs_history[round_].get("encoder/rho_minus_best_high") if main_rank else None)
+            if fall_is_within_noise(cfg, high):  # freeze_on=fall_beyond_noise: a fall inside the noise trains on
+                progress["rep_within_noise"] = [*progress.get("rep_within_noise", []), round_]
+                if main_rank:
+                    print(f"representation.rounds=best: round {round_}'s {best_key} {rho:.3f} < round "
+                          f"{best['round']}'s {best['rho']:.3f}, within the held-out noise (interval up to "
+                          f"{high:+.3f}): training goes on; round {best['round']} stays the best")
                 break
             # worse than an earlier round on the held-out states: back to that round's encoder and NeRF, frozen
             # from now on, and this round's dynamics updates once more on its embeddings (then re-measured)

@@ -186,6 +186,12 @@ def validate_config(cfg: DictConfig) -> None:
     if cfg.representation.best_by not in BEST_BY:
         raise ValueError(f"representation.best_by: expected one of {sorted(BEST_BY)}, got "
                          f"{cfg.representation.best_by!r}")
+    if cfg.representation.freeze_on not in FREEZE_ON:
+        raise ValueError(f"representation.freeze_on: expected one of {list(FREEZE_ON)}, got "
+                         f"{cfg.representation.freeze_on!r}")
+    if cfg.representation.freeze_on == "fall_beyond_noise" and cfg.representation.best_by != "embedding_cd":
+        raise ValueError("representation.freeze_on=fall_beyond_noise reads the paired interval of the encoder rho, "
+                         f"which only best_by=embedding_cd measures; got best_by={cfg.representation.best_by!r}")
     if rep_rounds == "best":
         if not cfg.diagnostics.enabled:
             raise ValueError("representation.rounds=best keeps the round whose encoder ranks the held-out states best, "
@@ -503,6 +509,19 @@ def representation_target(cfg: DictConfig, round_: int, progress: dict) -> int:
 
 # representation.best_by: the diagnostics key that representation.rounds=best compares between rounds
 BEST_BY = {"embedding_cd": "encoder/embedding_cd_spearman", "goal_train": "encoder/goal_spearman_within_goal_train"}
+
+
+# representation.freeze_on: which fall of the compared figure freezes a rounds=best run
+FREEZE_ON = ("any_fall", "fall_beyond_noise")
+
+
+def fall_is_within_noise(cfg: DictConfig, high: float | None) -> bool:
+    """``representation.freeze_on=fall_beyond_noise``: whether a round whose figure fell below the best round's
+    trains on, because the upper end ``high`` of the paired 95% interval of (this round's rho - the best
+    round's) reaches zero. Never with ``any_fall``; a missing or NaN bound is no evidence of noise."""
+    if cfg.representation.freeze_on != "fall_beyond_noise" or high is None or math.isnan(high):
+        return False
+    return high >= 0.0
 
 
 def is_better_representation(rho: float, best: dict | None) -> bool:
