@@ -1,0 +1,75 @@
+"""Cost of the goal-relabeling pool's true-cost matrix, the recipe's largest single computation in the dynamics stage.
+
+Each time the replay buffer has grown, the recipe (``update_goal_pool``) computes the Chamfer distance of every
+stored next state to each of ``dynamics.relabel_goals`` (64) pool states, with
+:func:`deformnet_rl.diagnostics.pairwise_chamfer` (one k-d tree per set, batched queries on every core). This
+script times that matrix at the sizes the presets reach on Pinch (2,995 particles; the quarter-turn augmentation
+stores every trajectory 4 times) and, in the same process, the per-pair baseline it replaced
+(:func:`deformnet_rl.metrics.chamfer_distance` on each pair, timed on a sample of pairs and scaled to the matrix).
+
+The particle sets are made here: a cube of ``P`` particles (Pinch's start shape) with a smooth random
+displacement per state, so the k-d trees see coherent, clustered sets like the simulator's.
+
+Usage::
+
+    .venv/bin/python benchmarks/relabel_pool.py                     # quickstart and cpu_long sizes on Pinch
+    .venv/bin/python benchmarks/relabel_pool.py --states 150 --particles 2000
+
+Measured 2026-12-21 beside two training runs and the test suite (not a timing; see the README): 320 x 64 at
+2,995 particles took 115 s (uniform random points) on this 2-core machine, where the quickstart's whole dynamics
+stage was 316 s on the idle machine; it runs twice in the quickstart (320 and 360 stored states).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from deformnet_rl.diagnostics import pairwise_chamfer
+from deformnet_rl.metrics import chamfer_distance
+
+# (label, stored next states, pool): Pinch's cpu preset (16 random trajectories x 5 steps x 4 quarter-turns, then
+# 2 MPC trajectories) and cpu_long (30 random, then 5 per round)
+SIZES = [("quickstart, round 0", 320, 64), ("quickstart, round 1", 360, 64), ("cpu_long, round 0", 600, 64)]
+
+
+def particle_sets(n: int, p: int, seed: int = 0) -> torch.Tensor:
+    """``(n, p, 3)``: a 4 cm cube of ``p`` particles, each state displaced by its own smooth random field."""
+    g = torch.Generator().manual_seed(seed)
+    cube = torch.rand(p, 3, generator=g) * 0.04
+    freq = torch.randn(n, 3, 3, generator=g) * 40.0
+    amp = torch.rand(n, 1, 3, generator=g) * 0.01
+    return cube + amp * torch.sin(cube @ freq)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--states", type=int, default=None, help="one size instead of the presets' (with --pool)")
+    parser.add_argument("--pool", type=int, default=64)
+    parser.add_argument("--particles", type=int, default=2995, help="particles per set (Pinch: 2,995)")
+    parser.add_argument("--baseline-pairs", type=int, default=40, help="pairs timed for the per-pair baseline")
+    args = parser.parse_args()
+    sizes = SIZES if args.states is None else [("given", args.states, args.pool)]
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.particles} particles per set")
+    print("| size | states x pool | pairwise_chamfer s | per-pair baseline s (scaled) | speed-up |")
+    print("|---|---|---:|---:|---:|")
+    for label, n, pool in sizes:
+        sets = particle_sets(n, args.particles)
+        goals = sets[:pool]
+        t0 = time.perf_counter()
+        matrix = pairwise_chamfer(sets, goals)
+        fast = time.perf_counter() - t0
+        rng = np.random.default_rng(0)
+        pairs = [(int(i), int(j)) for i, j in zip(rng.integers(0, n, args.baseline_pairs),
+                                                  rng.integers(0, pool, args.baseline_pairs), strict=True)]
+        t0 = time.perf_counter()
+        slow = [float(chamfer_distance(sets[i].double(), goals[j].double())) for i, j in pairs]
+        per_pair = (time.perf_counter() - t0) / len(pairs)
+        assert np.allclose([matrix[i, j] for i, j in pairs], slow, rtol=1e-6, atol=1e-9), "the two disagree"
+        print(f"| {label} | {n} x {pool} | {fast:.1f} | {per_pair * n * pool:.1f} | {per_pair * n * pool / fast:.1f}x |")
+
+
+if __name__ == "__main__":
+    main()
