@@ -157,7 +157,7 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     assert "| method | CD / No-op after step 1 | 2 | 3 |" in table
     assert "| DeformNet | " in table.split("after each step")[1] and "| No-op |" not in table.split("after each step")[1]
     assert (tmp_path / "cost_by_step.png").stat().st_size > 5_000
-    stages = {"collect_random", "representation", "dynamics", "collect_mpc", "evaluate", "diagnostics"}
+    stages = {"collect_random", "representation", "dynamics", "relabel_pool", "collect_mpc", "evaluate", "diagnostics"}
     assert set(payload["stages"]["seconds"]) == stages and set(payload["stages"]["peak_rss_mb"]) == stages
     # one entry of learning diagnostics per training round, each rung against its baseline
     rounds = payload["diagnostics"]

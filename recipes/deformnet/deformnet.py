@@ -530,8 +530,13 @@ def main(cfg: DictConfig) -> dict:
                     # only when the encoder or the buffer changed
                     refresh_embeddings(sequences, encoder)
                     if relabeler.fraction > 0:
+                        # its own stage: the pool's true-cost matrix is the dynamics stage's largest single
+                        # computation (benchmarks/relabel_pool.py), and "dynamics" leaves it out
+                        t_pool = time.perf_counter()
                         update_goal_pool(relabeler, sequences.storage, cfg.dynamics.relabel_goals, cfg.seed, pool_cache,
                                          ranks, pairwise_cost=relabel_cost[0])
+                        mark("relabel_pool", t_pool)
+                        t0 += time.perf_counter() - t_pool
                     refreshed_for = (progress["rep_updates"], len(sequences))
                 for _ in range(n_dyn):
                     batch = sequences.sample().reshape(-1, cfg.dynamics.sequence_length)  # this rank's share
