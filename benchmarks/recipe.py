@@ -2,7 +2,10 @@
 
 Runs the recipe in this process, then prints a markdown table of each stage's wall time and the process's
 peak RSS when the stage ended, and two ratios measured in the same run: an MPC data-collection step over a
-random-action step (what planning adds to a real step) and the whole run over the 15-minute target.
+random-action step (what planning adds to a real step) and the whole run over the 15-minute target. Beside them it
+prints this machine's dense float32 matmul throughput (a 2048^3 sgemm, before and after the run): the same code's
+stage times follow it, so wall times from two days compare only with it (2026-12-17: 282-312 GFLOP/s; 2026-12-21:
+109-135 GFLOP/s on the same idle 2-core machine, and the quickstart's stages were 1.1-1.9x slower).
 
 Usage:
     python benchmarks/recipe.py [hydra overrides ...]        # e.g. task=poke, preset=cpu, evaluation.episodes=2

@@ -15,9 +15,10 @@ Usage::
     .venv/bin/python benchmarks/relabel_pool.py                     # quickstart and cpu_long sizes on Pinch
     .venv/bin/python benchmarks/relabel_pool.py --states 150 --particles 2000
 
-Measured 2026-12-21 beside two training runs and the test suite (not a timing; see the README): 320 x 64 at
-2,995 particles took 115 s (uniform random points) on this 2-core machine, where the quickstart's whole dynamics
-stage was 316 s on the idle machine; it runs twice in the quickstart (320 and 360 stored states).
+Measured 2026-12-21 beside two training runs (not a timing): ``--states 80`` took 27.7 s for the 80 x 64 matrix,
+1.6x faster than the per-pair baseline in the same run. In the quickstart, where the recipe times it as its own
+stage (``relabel_pool``), its two matrices (320 and 360 stored states) took 177 s on the idle machine, against
+203 s for all the dynamics updates (README, "Two commands").
 """
 from __future__ import annotations
 
