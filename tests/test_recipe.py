@@ -528,6 +528,12 @@ def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dyn
     again = subprocess.run([sys.executable, str(collector), str(tmp_path / "checkpoint.pt"), "--out", str(fresh)],
                            capture_output=True, text=True, timeout=120)
     assert again.returncode != 0 and "exists" in again.stderr and "Traceback" not in again.stderr
+    for args, message in ((["--trajectories", "0", "--out", str(tmp_path / "h0.pt")], "--trajectories must be >= 1"),
+                          (["--out", str(tmp_path / "h1.pt")], "no checkpoint at")):
+        target = str(tmp_path / "checkpoint.pt") if "must be" in message else str(tmp_path / "none.pt")
+        bad = subprocess.run([sys.executable, str(collector), target, *args], capture_output=True, text=True,
+                             timeout=120)
+        assert bad.returncode != 0 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr[-500:]
 
 
 def test_freeze_on_fall_beyond_noise_trains_on_through_a_fall_inside_the_noise(tmp_path, monkeypatch, capsys):
