@@ -10,10 +10,16 @@ stores every trajectory 4 times) and, in the same process, the per-pair baseline
 The particle sets are made here: a cube of ``P`` particles (Pinch's start shape) with a smooth random
 displacement per state, so the k-d trees see coherent, clustered sets like the simulator's.
 
+The second table times what the recipe does when the buffer grows: the pool is a reservoir
+(``update_goal_pool``), so only the new rows and the old rows against the goals that entered are computed. Beside
+it, in the same process, the full recomputation of the same grown pool's matrix (what the recipe did before);
+the two must agree.
+
 Usage::
 
     .venv/bin/python benchmarks/relabel_pool.py                     # quickstart and cpu_long sizes on Pinch
     .venv/bin/python benchmarks/relabel_pool.py --states 150 --particles 2000
+    .venv/bin/python benchmarks/relabel_pool.py --growth-only --particles 1000
 
 Measured 2026-12-21 beside two training runs (not a timing): ``--states 80`` took 27.7 s for the 80 x 64 matrix,
 1.6x faster than the per-pair baseline in the same run. In the quickstart, where the recipe times it as its own
@@ -27,13 +33,18 @@ import time
 
 import numpy as np
 import torch
+from tensordict import TensorDict
 
+from deformnet_recipes.deformnet.deformnet import update_goal_pool
 from deformnet_rl.diagnostics import pairwise_chamfer
 from deformnet_rl.metrics import chamfer_distance
+from deformnet_rl.relabeling import GoalRelabeler
 
 # (label, stored next states, pool): Pinch's cpu preset (16 random trajectories x 5 steps x 4 quarter-turns, then
 # 2 MPC trajectories) and cpu_long (30 random, then 5 per round)
 SIZES = [("quickstart, round 0", 320, 64), ("quickstart, round 1", 360, 64), ("cpu_long, round 0", 600, 64)]
+# (label, stored before, stored after, pool): the buffer's growth after an MPC round
+GROWTH = [("quickstart, round 1", 320, 360, 64), ("cpu_long, round 1", 600, 700, 64)]
 
 
 def particle_sets(n: int, p: int, seed: int = 0) -> torch.Tensor:
@@ -51,9 +62,37 @@ def main() -> None:
     parser.add_argument("--pool", type=int, default=64)
     parser.add_argument("--particles", type=int, default=2995, help="particles per set (Pinch: 2,995)")
     parser.add_argument("--baseline-pairs", type=int, default=40, help="pairs timed for the per-pair baseline")
+    parser.add_argument("--growth-only", action="store_true", help="only the second table (the buffer's growth)")
     args = parser.parse_args()
     sizes = SIZES if args.states is None else [("given", args.states, args.pool)]
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.particles} particles per set")
+    if not args.growth_only:
+        full_matrices(sizes, args)
+    growth(GROWTH, args)
+
+
+def growth(sizes, args) -> None:
+    print("\nThe buffer grew: the reservoir's update against the full recomputation of the same pool")
+    print("| growth | pairs computed (reservoir / full) | update_goal_pool s | full matrix s | speed-up |")
+    print("|---|---|---:|---:|---:|")
+    for label, n0, n, pool in sizes:
+        sets = particle_sets(n, args.particles, seed=1)
+        stored = TensorDict({"next": {"particles": sets, "embedding": torch.zeros(n, 8)}}, [n])
+        cache: dict = {}
+        update_goal_pool(GoalRelabeler(fraction=0.5), stored[:n0], pool, seed=0, costs_done=cache)
+        before = cache["pairs"]
+        t0 = time.perf_counter()
+        update_goal_pool(GoalRelabeler(fraction=0.5), stored, pool, seed=0, costs_done=cache)
+        grown = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        full = pairwise_chamfer(sets, sets[cache["pool"]])
+        baseline = time.perf_counter() - t0
+        assert np.allclose(cache["costs"].numpy(), full, rtol=1e-12), "the reservoir's matrix is not the full one"
+        print(f"| {label}: {n0} -> {n} | {cache['pairs'] - before} / {n * pool} | {grown:.1f} | {baseline:.1f} | "
+              f"{baseline / grown:.1f}x |")
+
+
+def full_matrices(sizes, args) -> None:
     print("| size | states x pool | pairwise_chamfer s | per-pair baseline s (scaled) | speed-up |")
     print("|---|---|---:|---:|---:|")
     for label, n, pool in sizes:

@@ -66,6 +66,10 @@ def test_added_key_is_rejected_by_validation():
         ("collect.ray.address=nowhere", "collect.ray.address: expected null, 'auto' or 'host:port'"),
         ("distributed.timeout_s=0", "distributed.timeout_s: expected a positive number of seconds"),
         ("collect.random_steps=3", r"dynamics.sequence_length \(4\) must not exceed collect.random_steps \(3\)"),
+        # the default run (Pinch, cpu) stores 16 random + 2 MPC trajectories of 5 steps, 4 quarter-turns each
+        ("collect.buffer_size=359", r"collect.buffer_size=359 holds fewer frames than this run stores \(up to 360"),
+        ("collect.rounds=-1", r"collect.rounds: expected an integer >= 0"),
+        ("collect.trajectories_per_round=1.5", r"collect.trajectories_per_round: expected an integer >= 0"),
     ],
 )
 def test_bad_values_are_named(override, message):

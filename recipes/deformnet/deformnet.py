@@ -116,18 +116,63 @@ def update_goal_pool(relabeler: GoalRelabeler, storage, pool: int, seed: int, co
     """Pool of stored next states as relabeled goals: the task costs (``pairwise_cost``, e.g. Chamfer in
     metres) of every stored next state against each, computed when the buffer grew (by rank 0 alone under
     ``torchrun``, then sent to the others); embeddings read from the storage (call after
-    ``refresh_embeddings``, which re-encodes them with the current encoder)."""
+    ``refresh_embeddings``, which re-encodes them with the current encoder).
+
+    The pool is a reservoir (Vitter's algorithm R): the first call draws ``pool`` states uniformly, and
+    each state stored after it enters with probability ``pool / (its index + 1)`` in the place of a
+    uniformly drawn one, so the pool stays a uniform draw of everything stored. When the buffer grew from
+    ``n0`` to ``n`` states, only the new rows (``n - n0`` states against the pool) and the old rows against
+    the goals that entered are computed; the rest of the matrix is kept (``costs_done`` holds it). Growing
+    from 320 to 360 stored states with a 64-state pool, that is about a fifth of the pairs of a full
+    recomputation (``benchmarks/relabel_pool.py``). A buffer that shrank (a resume truncates it) starts over.
+    ``costs_done["pairs"]`` counts the pairs computed, for the record.
+    """
     n = len(storage)
-    if costs_done.get("n") != n:
-        g = torch.Generator().manual_seed(seed + n)
-        costs_done["pool"] = torch.randperm(n, generator=g)[: min(pool, n)]
-        costs = None
-        if ranks is None or ranks.is_main:
+    if costs_done.get("n") == n:
+        relabeler.set_pool(storage[costs_done["pool"]]["next", "embedding"], costs_done["costs"])
+        return
+    g = torch.Generator().manual_seed(seed + n)
+    n0 = costs_done.get("n")
+    main = ranks is None or ranks.is_main
+    costs = None
+    if n0 is None or n0 > n:  # first call, or the buffer shrank: a fresh uniform draw, the whole matrix
+        chosen = torch.randperm(n, generator=g)[: min(pool, n)]
+        if main:
             particles = storage[torch.arange(n)]["next", "particles"]
-            costs = np.asarray(pairwise_cost(particles, particles[costs_done["pool"]]), dtype=np.float64)
-        costs_done["costs"] = torch.from_numpy(ranks.broadcast(costs) if ranks is not None else costs)
-        costs_done["n"] = n
-    relabeler.set_pool(storage[costs_done["pool"]]["next", "embedding"], costs_done["costs"])
+            costs = np.asarray(pairwise_cost(particles, particles[chosen]), dtype=np.float64)
+        computed = n * len(chosen)
+    else:
+        chosen = costs_done["pool"].clone()
+        slots = list(range(len(chosen)))
+        entered: dict[int, int] = {}  # slot -> the new index that took it (the last one, if several did)
+        for index in range(n0, n):
+            if len(slots) < pool:  # the pool is not full yet (fewer than `pool` states were stored)
+                slot, chosen = len(slots), torch.cat([chosen, torch.tensor([index])])
+                slots.append(slot)
+            else:
+                draw = int(torch.randint(index + 1, (1,), generator=g))
+                if draw >= pool:
+                    continue
+                slot = draw
+                chosen[slot] = index
+            entered[slot] = index
+        new_slots = sorted(entered)
+        if main:
+            new_rows = storage[torch.arange(n0, n)]["next", "particles"]
+            goals = storage[chosen]["next", "particles"]
+            costs = np.zeros((n, len(chosen)))
+            kept = [s for s in range(len(chosen)) if s not in entered]
+            old = costs_done["costs"].numpy()
+            costs[:n0, kept] = old[:, kept]
+            costs[n0:] = np.asarray(pairwise_cost(new_rows, goals), dtype=np.float64)
+            if new_slots:
+                old_rows = storage[torch.arange(n0)]["next", "particles"]
+                costs[:n0, new_slots] = np.asarray(pairwise_cost(old_rows, goals[new_slots]), dtype=np.float64)
+        computed = (n - n0) * len(chosen) + n0 * len(new_slots)
+    costs_done["costs"] = torch.from_numpy(ranks.broadcast(costs) if ranks is not None else costs)
+    costs_done["pool"], costs_done["n"] = chosen, n
+    costs_done["pairs"] = costs_done.get("pairs", 0) + computed
+    relabeler.set_pool(storage[chosen]["next", "embedding"], costs_done["costs"])
 
 
 class Periodic:

@@ -120,6 +120,15 @@ def checkpoint_config(state: dict) -> DictConfig:
     return OmegaConf.merge(reference, saved)
 
 
+def stored_frames_bound(cfg: DictConfig) -> int:
+    """The most frames a run stores: its random trajectories (``collect.random_steps`` each) and every MPC
+    round's (``env.max_steps`` each), 4 times over with ``collect.rotation_augmentation``."""
+    random_steps = cfg.collect.random_steps or cfg.env.max_steps
+    frames = (cfg.collect.random_trajectories * random_steps
+              + cfg.collect.rounds * cfg.collect.trajectories_per_round * cfg.env.max_steps)
+    return frames * (4 if cfg.collect.rotation_augmentation else 1)
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Reject keys that ``config.yaml`` does not declare (typos in overrides, ``+key=...``, task files).
 
@@ -232,6 +241,18 @@ def validate_config(cfg: DictConfig) -> None:
         if cfg.dynamics.sequence_length > random_steps:
             raise ValueError(f"dynamics.sequence_length ({cfg.dynamics.sequence_length}) must not exceed "
                              f"collect.random_steps ({random_steps}): the random trajectories would never be sampled")
+    for key in ("collect.rounds", "collect.trajectories_per_round"):
+        value = OmegaConf.select(cfg, key)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise ValueError(f"{key}: expected an integer >= 0, got {value!r}")
+    stored = stored_frames_bound(cfg)
+    if not isinstance(cfg.collect.buffer_size, int) or stored > cfg.collect.buffer_size:
+        # the storage would wrap: a frame overwritten in place keeps its slot, and the relabeling pool's
+        # cost rows and each frame's frame_index would then describe another state
+        raise ValueError(f"collect.buffer_size={cfg.collect.buffer_size!r} holds fewer frames than this run stores "
+                         f"(up to {stored}: random and MPC trajectories x their steps"
+                         f"{' x 4 quarter-turns' if cfg.collect.rotation_augmentation else ''}); "
+                         f"set collect.buffer_size={stored} or more")
 
 
 # ------------------------------------------------------------------------------------------------ env
