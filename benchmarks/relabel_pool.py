@@ -63,12 +63,20 @@ def main() -> None:
     parser.add_argument("--particles", type=int, default=2995, help="particles per set (Pinch: 2,995)")
     parser.add_argument("--baseline-pairs", type=int, default=40, help="pairs timed for the per-pair baseline")
     parser.add_argument("--growth-only", action="store_true", help="only the second table (the buffer's growth)")
+    parser.add_argument("--growth", type=int, nargs=2, metavar=("BEFORE", "AFTER"), default=None,
+                        help="one growth instead of the presets' (stored states before and after, with --pool)")
     args = parser.parse_args()
+    if args.growth is not None and not 1 <= args.growth[0] < args.growth[1]:
+        parser.error(f"--growth: expected 1 <= BEFORE < AFTER, got {args.growth[0]} {args.growth[1]}")
+    for name in ("states", "pool", "particles", "baseline_pairs"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            parser.error(f"--{name.replace('_', '-')}: expected a positive integer, got {value}")
     sizes = SIZES if args.states is None else [("given", args.states, args.pool)]
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.particles} particles per set")
     if not args.growth_only:
         full_matrices(sizes, args)
-    growth(GROWTH, args)
+    growth(GROWTH if args.growth is None else [("given", *args.growth, args.pool)], args)
 
 
 def growth(sizes, args) -> None:
@@ -97,6 +105,7 @@ def full_matrices(sizes, args) -> None:
     print("|---|---|---:|---:|---:|")
     for label, n, pool in sizes:
         sets = particle_sets(n, args.particles)
+        pool = min(pool, n)  # a pool larger than the buffer holds every stored state, as in the recipe
         goals = sets[:pool]
         t0 = time.perf_counter()
         matrix = pairwise_chamfer(sets, goals)

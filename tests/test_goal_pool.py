@@ -4,6 +4,10 @@ When the buffer grows, only the new rows and the old rows against the goals that
 matrix must equal a full recomputation on the same pool, and the pool must stay a uniform draw of
 everything stored.
 """
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import torch
 from tensordict import TensorDict
@@ -78,3 +82,14 @@ def test_the_reservoir_keeps_the_pool_a_uniform_draw_of_everything_stored():
         counts[cache["pool"].numpy()] += 1
     expected = 400 * 8 / 60  # 53.3 per index; the mean of 30 indices has a std of about 1.3
     assert abs(counts[:30].mean() - expected) < 6 and abs(counts[30:].mean() - expected) < 6, counts
+
+
+def test_the_pool_benchmark_runs_and_checks_the_reservoir_against_the_full_matrix():
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "relabel_pool.py"
+    out = subprocess.run([sys.executable, str(script), "--states", "12", "--pool", "8", "--particles", "16",
+                          "--baseline-pairs", "4", "--growth", "12", "20"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "| given | 12 x 8 |" in out.stdout and "| given: 12 -> 20 |" in out.stdout
+    bad = subprocess.run([sys.executable, str(script), "--growth", "20", "12"], capture_output=True, text=True,
+                         timeout=300)
+    assert bad.returncode == 2 and "--growth: expected 1 <= BEFORE < AFTER, got 20 12" in bad.stderr
