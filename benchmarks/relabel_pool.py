@@ -1,6 +1,6 @@
 """Cost of the goal-relabeling pool's true-cost matrix, the recipe's largest single computation in the dynamics stage.
 
-Each time the replay buffer has grown, the recipe (``update_goal_pool``) computes the Chamfer distance of every
+Each time the replay buffer has grown, the recipe (``deformnet_rl.relabeling.GoalPool``) computes the Chamfer distance of every
 stored next state to each of ``dynamics.relabel_goals`` (64) pool states, with
 :func:`deformnet_rl.diagnostics.pairwise_chamfer` (one k-d tree per set, batched queries on every core). This
 script times that matrix at the sizes the presets reach on Pinch (2,995 particles; the quarter-turn augmentation
@@ -11,7 +11,7 @@ The particle sets are made here: a cube of ``P`` particles (Pinch's start shape)
 displacement per state, so the k-d trees see coherent, clustered sets like the simulator's.
 
 The second table times what the recipe does when the buffer grows: the pool is a reservoir
-(``update_goal_pool``), so only the new rows and the old rows against the goals that entered are computed. Beside
+(``deformnet_rl.relabeling.GoalPool``), so only the new rows and the old rows against the goals that entered are computed. Beside
 it, in the same process, the full recomputation of the same grown pool's matrix (what the recipe did before);
 the two must agree.
 
@@ -35,10 +35,9 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from deformnet_recipes.deformnet.deformnet import update_goal_pool
 from deformnet_rl.diagnostics import pairwise_chamfer
 from deformnet_rl.metrics import chamfer_distance
-from deformnet_rl.relabeling import GoalRelabeler
+from deformnet_rl.relabeling import GoalPool
 
 # (label, stored next states, pool): Pinch's cpu preset (16 random trajectories x 5 steps x 4 quarter-turns, then
 # 2 MPC trajectories) and cpu_long (30 random, then 5 per round)
@@ -81,22 +80,22 @@ def main() -> None:
 
 def growth(sizes, args) -> None:
     print("\nThe buffer grew: the reservoir's update against the full recomputation of the same pool")
-    print("| growth | pairs computed (reservoir / full) | update_goal_pool s | full matrix s | speed-up |")
+    print("| growth | pairs computed (reservoir / full) | GoalPool.update s | full matrix s | speed-up |")
     print("|---|---|---:|---:|---:|")
     for label, n0, n, pool in sizes:
         sets = particle_sets(n, args.particles, seed=1)
-        stored = TensorDict({"next": {"particles": sets, "embedding": torch.zeros(n, 8)}}, [n])
-        cache: dict = {}
-        update_goal_pool(GoalRelabeler(fraction=0.5), stored[:n0], pool, seed=0, costs_done=cache)
-        before = cache["pairs"]
+        stored = TensorDict({"next": {"particles": sets}}, [n])
+        reservoir = GoalPool(pool, pairwise_chamfer, seed=0)
+        reservoir.update(stored[:n0])
+        before = reservoir.pairs
         t0 = time.perf_counter()
-        update_goal_pool(GoalRelabeler(fraction=0.5), stored, pool, seed=0, costs_done=cache)
+        reservoir.update(stored)
         grown = time.perf_counter() - t0
         t0 = time.perf_counter()
-        full = pairwise_chamfer(sets, sets[cache["pool"]])
+        full = pairwise_chamfer(sets, sets[reservoir.indices])
         baseline = time.perf_counter() - t0
-        assert np.allclose(cache["costs"].numpy(), full, rtol=1e-12), "the reservoir's matrix is not the full one"
-        print(f"| {label}: {n0} -> {n} | {cache['pairs'] - before} / {n * pool} | {grown:.1f} | {baseline:.1f} | "
+        assert np.allclose(reservoir.costs.numpy(), full, rtol=1e-12), "the reservoir's matrix is not the full one"
+        print(f"| {label}: {n0} -> {n} | {reservoir.pairs - before} / {n * pool} | {grown:.1f} | {baseline:.1f} | "
               f"{baseline / grown:.1f}x |")
 
 

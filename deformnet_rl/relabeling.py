@@ -11,15 +11,125 @@ Pooled goals are rarely close to the state they are paired with, while planning 
 close to the goal. ``future_fraction`` adds HER's own "future" goals: the sequence's own last next state,
 whose cost against each step of the sequence is computed from the batch's particles (0 at the last step),
 so the head also sees the states next to their goal.
+
+:class:`GoalPool` keeps the pool and its cost matrix (every stored state against every pool goal) across the
+buffer's growth: a reservoir, so that a grown buffer costs only its new rows and the goals that entered.
 """
 from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["GoalRelabeler"]
+__all__ = ["GoalPool", "GoalRelabeler"]
+
+
+class GoalPool:
+    """A pool of stored states to serve as relabeled goals, and the true cost of every stored state to each.
+
+    The pool is a reservoir (Vitter's algorithm R): the first :meth:`update` draws ``size`` states uniformly, and
+    each state stored after it enters with probability ``size / (its index + 1)`` in the place of a uniformly
+    drawn one, so the pool stays a uniform draw of everything stored. When the storage grew from ``n0`` to ``n``
+    states, only the new rows (``n - n0`` states against the pool) and the old rows against the goals that
+    entered are computed; the rest of the matrix is kept. Growing from 320 to 360 stored states with 64 goals,
+    that is a fifth of the pairs of a full recomputation (``benchmarks/relabel_pool.py``: 4.8x faster on
+    Pinch's particle sets). A storage that shrank (a resume truncates it) starts over with a fresh draw.
+
+    Written here because the pool must index the cost matrix by the storage's own rows (``frame_index``), which
+    TorchRL's samplers do not expose; the costs themselves come from ``pairwise_cost``, e.g.
+    :func:`deformnet_rl.diagnostics.pairwise_chamfer`.
+
+    Args:
+        size: goals in the pool (fewer while fewer states are stored).
+        pairwise_cost: ``(a (A, P, 3), b (B, P, 3)) -> (A, B)`` costs, in the task's unit.
+        seed: the draws of update ``k`` use ``seed + len(storage)``, so every process draws the same pool.
+        key: the entry of the stored states whose costs are compared.
+
+    Attributes:
+        indices: ``(G,)`` storage rows of the goals; ``costs``: ``(N, G)`` float64; ``pairs``: pairs computed.
+
+    Examples:
+        >>> import numpy as np, torch
+        >>> from tensordict import TensorDict
+        >>> from deformnet_rl.diagnostics import pairwise_chamfer
+        >>> stored = TensorDict({"next": {"particles": torch.rand(12, 5, 3)}}, [12])
+        >>> pool = GoalPool(4, pairwise_chamfer)
+        >>> pool.update(stored[:8]), pool.update(stored[:8]), pool.update(stored)
+        (True, False, True)
+        >>> np.allclose(pool.costs, pairwise_chamfer(stored["next", "particles"], stored[pool.indices]["next", "particles"]))
+        True
+    """
+
+    def __init__(self, size: int, pairwise_cost: Callable, *, seed: int = 0,
+                 key: tuple[str, ...] | str = ("next", "particles")):
+        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+            raise ValueError(f"GoalPool: size expected a positive integer, got {size!r}")
+        self.size, self.pairwise_cost, self.seed, self.key = size, pairwise_cost, int(seed), key
+        self.n: int | None = None
+        self.indices: torch.Tensor | None = None
+        self.costs: torch.Tensor | None = None
+        self.pairs = 0
+
+    def update(self, storage, *, compute: bool = True, share: Callable | None = None) -> bool:
+        """Bring the pool and its matrix up to ``storage`` (indexable by a ``LongTensor``, with ``len``).
+
+        ``compute=False`` draws the same pool without computing costs, and ``share`` (``costs or None -> costs``,
+        e.g. a broadcast from the process that computed them) supplies the matrix: for ranks other than 0.
+        Returns whether anything changed.
+        """
+        n = len(storage)
+        if n == 0:
+            raise ValueError("GoalPool.update: the storage is empty")
+        if n == self.n:
+            return False
+        g = torch.Generator().manual_seed(self.seed + n)
+        n0 = self.n
+        costs = None
+        if n0 is None or n0 > n:  # first call, or the storage shrank: a fresh uniform draw, the whole matrix
+            chosen = torch.randperm(n, generator=g)[: min(self.size, n)]
+            if compute:
+                states = storage[torch.arange(n)][self.key]
+                costs = self._cost(states, states[chosen])
+            computed = n * len(chosen)
+        else:
+            chosen, entered = self._draw(n0, n, g)
+            if compute:
+                goals = storage[chosen][self.key]
+                costs = np.zeros((n, len(chosen)))
+                kept = [s for s in range(len(chosen)) if s not in entered]
+                costs[:n0, kept] = self.costs.numpy()[:, kept]
+                costs[n0:] = self._cost(storage[torch.arange(n0, n)][self.key], goals)
+                if entered:
+                    costs[:n0, entered] = self._cost(storage[torch.arange(n0)][self.key], goals[entered])
+            computed = (n - n0) * len(chosen) + n0 * len(entered)
+        if share is not None:
+            costs = share(costs)
+        if costs is None:
+            raise ValueError("GoalPool.update: compute=False needs share, which supplies the costs")
+        self.costs = torch.as_tensor(np.asarray(costs, dtype=np.float64))
+        self.indices, self.n = chosen, n
+        self.pairs += computed
+        return True
+
+    def _draw(self, n0: int, n: int, g: torch.Generator) -> tuple[torch.Tensor, list[int]]:
+        """Algorithm R over the new rows ``n0 .. n - 1``: the grown pool and its slots that took a new row."""
+        chosen = list(self.indices.tolist())
+        entered: set[int] = set()
+        for index in range(n0, n):
+            if len(chosen) < self.size:  # not full yet: fewer than `size` states were stored before
+                chosen.append(index)
+                entered.add(len(chosen) - 1)
+                continue
+            slot = int(torch.randint(index + 1, (1,), generator=g))
+            if slot < self.size:
+                chosen[slot] = index
+                entered.add(slot)
+        return torch.tensor(chosen, dtype=torch.long), sorted(entered)
+
+    def _cost(self, a, b) -> np.ndarray:
+        return np.asarray(self.pairwise_cost(a, b), dtype=np.float64)
 
 
 class GoalRelabeler:

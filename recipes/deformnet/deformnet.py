@@ -75,7 +75,7 @@ from deformnet_rl.checkpoint import (
 from deformnet_rl.diagnostics import encoder_rank_difference, pairwise_chamfer, pairwise_soft_iou
 from deformnet_rl.distributed import DistributedContext
 from deformnet_rl.metrics import chamfer_distance, soft_iou
-from deformnet_rl.relabeling import GoalRelabeler
+from deformnet_rl.relabeling import GoalPool, GoalRelabeler
 from deformnet_rl.scoring import cost_of
 
 _FRAME_KEYS = ("point_cloud", "rgb", "depth", "intrinsics", "extrinsics")
@@ -111,68 +111,15 @@ def relabel_costs(cfg: DictConfig, env):
     return None
 
 
-def update_goal_pool(relabeler: GoalRelabeler, storage, pool: int, seed: int, costs_done: dict,
-                     ranks: DistributedContext | None = None, pairwise_cost=pairwise_chamfer) -> None:
-    """Pool of stored next states as relabeled goals: the task costs (``pairwise_cost``, e.g. Chamfer in
-    metres) of every stored next state against each, computed when the buffer grew (by rank 0 alone under
-    ``torchrun``, then sent to the others); embeddings read from the storage (call after
-    ``refresh_embeddings``, which re-encodes them with the current encoder).
-
-    The pool is a reservoir (Vitter's algorithm R): the first call draws ``pool`` states uniformly, and
-    each state stored after it enters with probability ``pool / (its index + 1)`` in the place of a
-    uniformly drawn one, so the pool stays a uniform draw of everything stored. When the buffer grew from
-    ``n0`` to ``n`` states, only the new rows (``n - n0`` states against the pool) and the old rows against
-    the goals that entered are computed; the rest of the matrix is kept (``costs_done`` holds it). Growing
-    from 320 to 360 stored states with a 64-state pool, that is about a fifth of the pairs of a full
-    recomputation (``benchmarks/relabel_pool.py``). A buffer that shrank (a resume truncates it) starts over.
-    ``costs_done["pairs"]`` counts the pairs computed, for the record.
-    """
-    n = len(storage)
-    if costs_done.get("n") == n:
-        relabeler.set_pool(storage[costs_done["pool"]]["next", "embedding"], costs_done["costs"])
-        return
-    g = torch.Generator().manual_seed(seed + n)
-    n0 = costs_done.get("n")
+def update_goal_pool(relabeler: GoalRelabeler, storage, pool: GoalPool,
+                     ranks: DistributedContext | None = None) -> None:
+    """Bring the relabeling ``pool`` up to the storage and hand it to ``relabeler``: the task costs of every stored
+    next state against each pool goal, for the rows added since the last call (:class:`GoalPool`, a reservoir),
+    computed by rank 0 alone under ``torchrun`` and sent to the others; embeddings read from the storage (call
+    after ``refresh_embeddings``, which re-encodes them with the current encoder)."""
     main = ranks is None or ranks.is_main
-    costs = None
-    if n0 is None or n0 > n:  # first call, or the buffer shrank: a fresh uniform draw, the whole matrix
-        chosen = torch.randperm(n, generator=g)[: min(pool, n)]
-        if main:
-            particles = storage[torch.arange(n)]["next", "particles"]
-            costs = np.asarray(pairwise_cost(particles, particles[chosen]), dtype=np.float64)
-        computed = n * len(chosen)
-    else:
-        chosen = costs_done["pool"].clone()
-        slots = list(range(len(chosen)))
-        entered: dict[int, int] = {}  # slot -> the new index that took it (the last one, if several did)
-        for index in range(n0, n):
-            if len(slots) < pool:  # the pool is not full yet (fewer than `pool` states were stored)
-                slot, chosen = len(slots), torch.cat([chosen, torch.tensor([index])])
-                slots.append(slot)
-            else:
-                draw = int(torch.randint(index + 1, (1,), generator=g))
-                if draw >= pool:
-                    continue
-                slot = draw
-                chosen[slot] = index
-            entered[slot] = index
-        new_slots = sorted(entered)
-        if main:
-            new_rows = storage[torch.arange(n0, n)]["next", "particles"]
-            goals = storage[chosen]["next", "particles"]
-            costs = np.zeros((n, len(chosen)))
-            kept = [s for s in range(len(chosen)) if s not in entered]
-            old = costs_done["costs"].numpy()
-            costs[:n0, kept] = old[:, kept]
-            costs[n0:] = np.asarray(pairwise_cost(new_rows, goals), dtype=np.float64)
-            if new_slots:
-                old_rows = storage[torch.arange(n0)]["next", "particles"]
-                costs[:n0, new_slots] = np.asarray(pairwise_cost(old_rows, goals[new_slots]), dtype=np.float64)
-        computed = (n - n0) * len(chosen) + n0 * len(new_slots)
-    costs_done["costs"] = torch.from_numpy(ranks.broadcast(costs) if ranks is not None else costs)
-    costs_done["pool"], costs_done["n"] = chosen, n
-    costs_done["pairs"] = costs_done.get("pairs", 0) + computed
-    relabeler.set_pool(storage[chosen]["next", "embedding"], costs_done["costs"])
+    pool.update(storage, compute=main, share=None if ranks is None else ranks.broadcast)
+    relabeler.set_pool(storage[pool.indices]["next", "embedding"], pool.costs)
 
 
 class Periodic:
@@ -357,7 +304,7 @@ def main(cfg: DictConfig) -> dict:
                               reward_scale=cfg.dynamics.reward_scale, seed=cfg.seed + ranks.rank,
                               future_fraction=cfg.dynamics.future_relabel_fraction if relabel else 0.0,
                               cost_fn=relabel_cost[1] if relabel else None)
-    pool_cache: dict = {}
+    goal_pool = GoalPool(cfg.dynamics.relabel_goals, relabel_cost[0], seed=cfg.seed) if relabel else None
     rungs_history: list[dict] = []
 
     def checkpoint():
@@ -578,8 +525,7 @@ def main(cfg: DictConfig) -> dict:
                         # its own stage: the pool's true-cost matrix is the dynamics stage's largest single
                         # computation (benchmarks/relabel_pool.py), and "dynamics" leaves it out
                         t_pool = time.perf_counter()
-                        update_goal_pool(relabeler, sequences.storage, cfg.dynamics.relabel_goals, cfg.seed, pool_cache,
-                                         ranks, pairwise_cost=relabel_cost[0])
+                        update_goal_pool(relabeler, sequences.storage, goal_pool, ranks)
                         mark("relabel_pool", t_pool)
                         t0 += time.perf_counter() - t_pool
                     refreshed_for = (progress["rep_updates"], len(sequences))
