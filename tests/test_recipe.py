@@ -583,3 +583,25 @@ def test_representation_rounds_freezes_the_encoder_after_that_many_rounds(tmp_pa
     assert state["progress"]["round"] == 2
     assert state["progress"]["rep_updates"] == 6 and state["progress"]["dyn_updates"] == 12
 
+
+
+def test_diagnostics_own_rng_leaves_the_trained_model_as_it_is_whatever_their_size(tmp_path):
+    """diagnostics.own_rng=true: 2 or 3 held-out trajectories, or none, train the same first-round model (they
+    draw from a fork of torch's generator); with the default (false) the extra trajectory's draws move the
+    training's. (Later rounds still depend on them through the env's state and the rungs the policy reads.)"""
+    def trained(name, extra):
+        deformnet.main(_cfg(tmp_path / name, ["collect.rounds=0", "evaluation.episodes=1",
+                                              "evaluation.compare_random=false", "evaluation.compare_oracle=false",
+                                              "diagnostics.planner_episodes=0", *extra]))
+        state = load_checkpoint(tmp_path / name / "checkpoint.pt")
+        return {**state["encoder"], **{f"wm.{k}": v for k, v in state["world_model"].items()}}
+
+    def same(a, b):
+        return all(torch.equal(a[k], b[k]) for k in a)
+
+    own = [trained(f"own{t}", ["diagnostics.own_rng=true", f"diagnostics.trajectories={t}"]) for t in (2, 3)]
+    assert same(*own), "with diagnostics.own_rng the held-out set's size changed the trained model"
+    shared = [trained(f"shared{t}", [f"diagnostics.trajectories={t}"]) for t in (2, 3)]
+    assert not same(*shared), "the held-out set's size no longer changes the default's training: update the docs"
+    off = trained("off", ["diagnostics.enabled=false"])
+    assert same(own[0], off), "with diagnostics.own_rng a run trains as one without diagnostics"

@@ -163,6 +163,12 @@ diagnostics:                 # per-round checks of every rung on held-out data (
   trajectories: 2            # held-out random trajectories (never in the replay buffer)
   nerf_frames: 4             # held-out frames rendered for the NeRF check
   planner_episodes: 2        # closed-loop episodes on train and on test goals per round (0: off)
+  own_rng: false             # true: the diagnostics draw from a fork of torch's generator, so the first round trains
+                             # the same model whatever their size and whether they run (tested); the MPC rounds
+                             # after them still depend on them (the env's state after their episodes, the rungs the
+                             # policy reads). false (every figure measured so far): they advance the training's
+                             # generator, so 8 held-out trajectories instead of 2 train another model from round 0
+                             # on (Poke s0, the same round kept: 1.01x and 0.81x the No-op cost; docs/learning.md)
 
 ppo:                         # method=ppo only (recipes/ppo): the PPO baseline, Stable-Baselines3's defaults
   total_frames: null         # env steps (null: DeformNet's data on this config, random + MPC trajectories)

@@ -28,6 +28,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     UNSTORED_KEYS,
     check_ray_backend,
     clone_state,
+    diagnostics_rng,
     fall_is_within_noise,
     is_better_representation,
     load_resume_checkpoint,
@@ -413,13 +414,14 @@ def main(cfg: DictConfig) -> dict:
     if cfg.diagnostics.enabled and main_rank:
         t0 = time.perf_counter()
         heldout_path = out / "heldout.pt"
-        if heldout_path.exists():
-            heldout = torch.load(heldout_path, weights_only=False)
-        else:
-            heldout = collect_heldout(env, cfg.diagnostics.trajectories, max_steps, seed=cfg.seed + 500)
-            torch.save(heldout, heldout_path)
-        goals = {split: goal_set(env, split) for split in ("train", "test")}
-        goal_costs = {split: true_costs(env, heldout, goals[split]) for split in goals}
+        with diagnostics_rng(cfg):
+            if heldout_path.exists():
+                heldout = torch.load(heldout_path, weights_only=False)
+            else:
+                heldout = collect_heldout(env, cfg.diagnostics.trajectories, max_steps, seed=cfg.seed + 500)
+                torch.save(heldout, heldout_path)
+            goals = {split: goal_set(env, split) for split in ("train", "test")}
+            goal_costs = {split: true_costs(env, heldout, goals[split]) for split in goals}
         mark("diagnostics", t0)
 
     def closed_loop(split: str, rung: dict):
@@ -554,7 +556,8 @@ def main(cfg: DictConfig) -> dict:
             bar.close()
             ranks.check_in_sync(encoder, renderer, world_model, what="models")  # DDP kept them equal
             if main_rank:
-                measure_round(round_)
+                with diagnostics_rng(cfg):
+                    measure_round(round_)
             if not keep_best or progress["rep_frozen_at"] is not None:
                 break
             # rank 0 alone measured the held-out rho; every rank takes the same decision from it and keeps (or

@@ -5,6 +5,7 @@ reused in a loop of one's own.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import socket
@@ -129,6 +130,16 @@ def stored_frames_bound(cfg: DictConfig) -> int:
     return frames * (4 if cfg.collect.rotation_augmentation else 1)
 
 
+def diagnostics_rng(cfg: DictConfig):
+    """The context the diagnostics run in: with ``diagnostics.own_rng``, a fork of torch's generators
+    (``torch.random.fork_rng``), restored after them, so that measuring does not move the training's draws
+    (rays, minibatches, the planner's samples); otherwise nothing."""
+    if not cfg.diagnostics.own_rng:
+        return contextlib.nullcontext()
+    device = torch.device(cfg.device)
+    return torch.random.fork_rng(devices=[device.index or 0] if device.type == "cuda" else [])
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Reject keys that ``config.yaml`` does not declare (typos in overrides, ``+key=...``, task files).
 
@@ -176,7 +187,7 @@ def validate_config(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
             raise ValueError(f"{key}: expected a number >= 0, got {value!r}")
-    for key in ("dynamics.decode_initial", "dynamics.reward_compare", "planning.stop_check"):
+    for key in ("dynamics.decode_initial", "dynamics.reward_compare", "planning.stop_check", "diagnostics.own_rng"):
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, bool):
             raise ValueError(f"{key}: expected true or false, got {value!r}")
