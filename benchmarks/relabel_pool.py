@@ -1,7 +1,7 @@
 """Cost of the goal-relabeling pool's true-cost matrix, the recipe's largest single computation in the dynamics stage.
 
-Each time the replay buffer has grown, the recipe (``deformnet_rl.relabeling.GoalPool``) computes the Chamfer distance of every
-stored next state to each of ``dynamics.relabel_goals`` (64) pool states, with
+Each time the replay buffer has grown, the recipe (``deformnet_rl.relabeling.GoalPool``) computes the Chamfer
+distance of every stored next state to each of ``dynamics.relabel_goals`` (64) pool states, with
 :func:`deformnet_rl.diagnostics.pairwise_chamfer` (one k-d tree per set, batched queries on every core). This
 script times that matrix at the sizes the presets reach on Pinch (2,995 particles; the quarter-turn augmentation
 stores every trajectory 4 times) and, in the same process, the per-pair baseline it replaced
@@ -10,9 +10,8 @@ stores every trajectory 4 times) and, in the same process, the per-pair baseline
 The particle sets are made here: a cube of ``P`` particles (Pinch's start shape) with a smooth random
 displacement per state, so the k-d trees see coherent, clustered sets like the simulator's.
 
-The second table times what the recipe does when the buffer grows: the pool is a reservoir
-(``deformnet_rl.relabeling.GoalPool``), so only the new rows and the old rows against the goals that entered are computed. Beside
-it, in the same process, the full recomputation of the same grown pool's matrix (what the recipe did before);
+The second table times what the recipe does when the buffer grows: the pool is a reservoir (``GoalPool``), so
+only the new rows and the old rows against the goals that entered are computed. Beside it, in the same process, the full recomputation of the same grown pool's matrix (what the recipe did before);
 the two must agree.
 
 Usage::
@@ -24,7 +23,9 @@ Usage::
 Measured 2026-12-21 beside two training runs (not a timing): ``--states 80`` took 27.7 s for the 80 x 64 matrix,
 1.6x faster than the per-pair baseline in the same run. In the quickstart, where the recipe times it as its own
 stage (``relabel_pool``), its two matrices (320 and 360 stored states) took 177 s on the idle machine, against
-203 s for all the dynamics updates (README, "Two commands").
+203 s for all the dynamics updates (README, "Two commands"). The second table, ``--growth-only`` beside two
+training runs (not a timing): 320 -> 360 stored states 22.9 s against 110.4 s for the full matrix (4.8x), 600 ->
+700 57.6 s against 238.2 s (4.1x); with the reservoir the quickstart's stage took 128 s on the idle machine.
 """
 from __future__ import annotations
 
@@ -95,7 +96,7 @@ def growth(sizes, args) -> None:
         full = pairwise_chamfer(sets, sets[reservoir.indices])
         baseline = time.perf_counter() - t0
         assert np.allclose(reservoir.costs.numpy(), full, rtol=1e-12), "the reservoir's matrix is not the full one"
-        print(f"| {label}: {n0} -> {n} | {reservoir.pairs - before} / {n * pool} | {grown:.1f} | {baseline:.1f} | "
+        print(f"| {label}: {n0} -> {n} | {reservoir.pairs - before} / {n * len(reservoir.indices)} | {grown:.1f} | {baseline:.1f} | "
               f"{baseline / grown:.1f}x |")
 
 

@@ -98,7 +98,7 @@ class GoalPool:
             if compute:
                 goals = storage[chosen][self.key]
                 costs = np.zeros((n, len(chosen)))
-                kept = [s for s in range(len(chosen)) if s not in entered]
+                kept = sorted(set(range(len(chosen))) - set(entered))
                 costs[:n0, kept] = self.costs.numpy()[:, kept]
                 costs[n0:] = self._cost(storage[torch.arange(n0, n)][self.key], goals)
                 if entered:
