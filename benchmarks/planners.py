@@ -28,7 +28,8 @@ planner call split into model compute (world-model forward calls), TorchRL rollo
 steps with horizon 10 and 4 iterations per call, on four problems with asymmetric action bounds whose
 optimum sits on a bound, at 48 to 3,072 trajectory evaluations per call (each planner's population chosen
 so that its own count matches; the count printed is measured on the model). It prints each cell's return
-and gap to the best known return (the best cell, or a long reference run), the time per call, and the
+and gap to the best known return (the best cell, or the reference: the exact receding-horizon controller on the
+three convex point-mass problems, a long ICEMPlanner run on the pendulum), the time per call, and the
 targets: ICEMPlanner's mean return >= the better peer's in every cell, its time per call <= 1.5x mbrl-lib's.
 
 Usage::
@@ -37,6 +38,13 @@ Usage::
     .venv/bin/python benchmarks/planners.py --quick      # a smaller grid, 2 seeds, for a smoke run
     .venv/bin/python benchmarks/planners.py --peers      # against mbrl-lib and pytorch_icem (~3 min)
     .venv/bin/python benchmarks/planners.py --peers --first-seed 5   # the same on held-out seeds 5-9
+    .venv/bin/python benchmarks/planners.py --peers --seeds 20 --first-seed 5   # 20 held-out seeds (~17 min)
+    .venv/bin/python benchmarks/planners.py --peers --regret --budgets 768 --seeds 10 --first-seed 5
+
+``--regret``: on the three convex problems, each planner is fed the exact receding-horizon controller's states in
+order (warm-starting from its own previous call) and scored by the regret of the action it executes,
+``J*(s) - J*(s | a)`` with ``J*`` the exact planning return (scipy's L-BFGS-B): a per-call measure of the
+optimiser that an early mistake cannot pay back later in the episode.
 """
 from __future__ import annotations
 
@@ -48,6 +56,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
@@ -68,7 +77,6 @@ except Exception:  # noqa: BLE001 - mbrl-lib is an optional peer; its absence is
 
 try:
     import colorednoise
-    import numpy as np
     import pytorch_icem
     import pytorch_icem.icem
 
@@ -395,6 +403,10 @@ PEER_PROBLEMS = {
         lambda: PendulumSwingUpEnv(action_low=-0.5, action_high=2.0),
         "pendulum hanging down, torque in [-0.5, 2]: swings on a one-sided torque"),
 }
+# The point-mass problems are linear-quadratic with box bounds: every call's planning problem is a convex QP,
+# so the receding-horizon controller that solves each one exactly has a single closed-loop return, the figure a
+# perfect optimiser would reach (the pendulum's is not convex: its reference is a long ICEMPlanner run).
+CONVEX_PEER_PROBLEMS = ("point_mass_far", "point_mass_asym", "point_mass_corner")
 PEER_BUDGETS = (48, 96, 192, 384, 768, 1536, 3072)
 PEER_STEPS, PEER_HORIZON, PEER_ITERS = 12, 10, 4
 
@@ -415,7 +427,10 @@ def _evaluations_per_call(name, population):
         return sum(pops) + kept * (PEER_ITERS - 1) + 1
     kept = math.ceil(0.3 * k)
     pops = [min(population, max(int(population * 1.25 ** -i), 2 * k)) for i in range(PEER_ITERS)]
-    return sum(pops) + kept  # shifted elites at the first iteration; later kept elites are not re-simulated
+    # the gradient step rolls its candidates out once per step and once more to score the last step
+    variant = ICEM_VARIANTS.get(name, {})
+    grad = (variant.get("grad_steps", 0) + 1) * variant.get("grad_candidates", 1) if variant.get("grad_steps") else 0
+    return sum(pops) + kept + grad  # shifted elites at the first iteration; later kept elites are not re-simulated
 
 
 def _population_for(name, budget):
@@ -438,6 +453,92 @@ def make_peer(name, env, population, seed):
     if name == "pytorch-icem":
         return PytorchICEMPolicy(env, PEER_HORIZON, PEER_ITERS, population, _top_k(population), seed)
     raise ValueError(name)
+
+
+def _exact_plan(env, root, warm=None, first=None, restarts=3):
+    """The horizon-``PEER_HORIZON`` plan from state ``root`` solved to tolerance: ``(return, plan (H, A))``.
+
+    scipy's L-BFGS-B (box bounds; the gradient by autograd through the model env itself) rather than a hand-written
+    QP solver: it is the bounded quasi-Newton method made for this. Started from ``warm`` and from ``restarts``
+    random points; on the convex problems they agree. ``first`` pins the first action (for the regret of an action).
+    """
+    from scipy.optimize import minimize
+
+    spec = env.action_spec
+    low, high = spec.space.low.double().numpy(), spec.space.high.double().numpy()
+    horizon, dim = PEER_HORIZON, spec.shape[-1]
+    lo, hi = np.tile(low, horizon), np.tile(high, horizon)
+    if first is not None:
+        lo[:dim] = hi[:dim] = np.asarray(first, dtype=np.float64)
+
+    def negative_return(x):
+        u = torch.tensor(x.reshape(horizon, dim), requires_grad=True)
+        td, total = root.clone(), 0.0
+        for t in range(horizon):
+            td.set("action", u[t].to(spec.dtype))
+            td = env.step(td)
+            total = total + td["next", "reward"].double().sum()
+            td = step_mdp(td)
+        (grad,) = torch.autograd.grad(-total, u)
+        return -float(total.detach()), grad.numpy().ravel()
+
+    rng = np.random.default_rng(0)
+    starts = [np.zeros_like(lo) if warm is None else warm] + [rng.uniform(lo, hi) for _ in range(restarts)]
+    best = min((minimize(negative_return, np.clip(x0, lo, hi), jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi, strict=True)),
+                         options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 5000}) for x0 in starts),
+               key=lambda r: r.fun)
+    return -float(best.fun), best.x.reshape(horizon, dim)
+
+
+def exact_mpc_trajectory(factory):
+    """The exact receding-horizon controller on a convex peers problem: each call's plan solved by
+    :func:`_exact_plan` (warm-started from the shifted previous one), its first action executed, ``PEER_STEPS``
+    times. Returns ``(closed-loop return, the states it planned from)``: a perfect optimiser's figure."""
+    env = factory()
+    td, total, warm, states = env.reset(), 0.0, None, []
+    for _ in range(PEER_STEPS):
+        root = td.select("observation")
+        states.append(root.clone())
+        _, plan = _exact_plan(env, root, warm)
+        td.set("action", torch.as_tensor(plan[0], dtype=env.action_spec.dtype))
+        td = env.step(td)
+        total += float(td["next", "reward"].sum())
+        td = step_mdp(td)
+        warm = np.concatenate([plan[1:], plan[-1:]]).ravel()
+    return total, states
+
+
+def planning_regret(problems, planners, budgets, seeds, first_seed=0):
+    """Per-call regret on the exact controller's states: ``J*(s) - J*(s | first action = a)``, where ``a`` is the
+    action a planner executes from ``s`` (each planner fed the same ``PEER_STEPS`` states in order, warm-starting
+    from its own previous call) and ``J*`` the exact planning return. Zero is a perfect call. Unlike the closed-loop
+    return, it does not let an early error be paid back later in the episode, and needs far fewer seeds."""
+    print(f"\n## Planning regret per call on the exact controller's states ({PEER_STEPS} calls, horizon "
+          f"{PEER_HORIZON}, {PEER_ITERS} iterations, seeds {first_seed}..{first_seed + seeds - 1}; mean of "
+          "J*(s) - J*(s | a))\n")
+    print("| problem | evals/call | " + " | ".join(planners) + " |")
+    print("|---|---|" + "---|" * len(planners))
+    out = {}
+    for prob in problems:
+        factory = PEER_PROBLEMS[prob][0]
+        env = factory()
+        _, states = exact_mpc_trajectory(factory)
+        exact = [_exact_plan(env, s) for s in states]
+        for budget in budgets:
+            cells = []
+            for name in planners:
+                regrets = []
+                for seed in range(first_seed, first_seed + seeds):
+                    run_env = factory()
+                    torch.manual_seed(seed)
+                    policy = make_peer(name, run_env, _population_for(name, budget), seed)
+                    for s, (j, plan) in zip(states, exact, strict=True):
+                        action = policy(s.clone())["action"].double().numpy()
+                        regrets.append(j - _exact_plan(env, s, plan.ravel(), first=action, restarts=0)[0])
+                out[(prob, name, budget)] = statistics.mean(regrets)
+                cells.append(f"{out[(prob, name, budget)]:.2e}")
+            print(f"| {prob} | {budget} | " + " | ".join(cells) + " |", flush=True)
+    return out
 
 
 def run_peers(problems, planners, budgets, seeds, first_seed=0):
@@ -471,18 +572,24 @@ def run_peers(problems, planners, budgets, seeds, first_seed=0):
                 r = results[(prob, name, budget)]
                 print(f"{prob:18s} {name:13s} budget {budget:5d} (N={pops[name]:4d}) evals/call {r['evals']:7.1f} "
                       f"return {r['return']:10.4f} ± {r['std']:.4f}  {r['call_ms']:.1f} ms/call", flush=True)
-        # the best known return: the best cell, or a long reference run of ICEMPlanner (10 iterations of 1,024
-        # candidates with the gradient step, about 8,000 evaluations per call), whichever is higher
-        rets = []
-        for seed in range(first_seed, first_seed + seeds):
-            env = factory()
-            torch.manual_seed(seed)
-            planner = ICEMPlanner(env, PEER_HORIZON, 10, 1024, 32, seed=seed, grad_steps=20, init_std=1.0,
-                                  bound_handling="project")
-            rets.append(-closed_loop(env, planner, Meter(PEER_HORIZON), PEER_STEPS)[0])
-        results[(prob, "reference")] = statistics.mean(rets)
-        results[(prob, "best")] = max([statistics.mean(rets)] + [r["return"] for (p, *_), r in results.items()
-                                                                  if p == prob and isinstance(r, dict)])
+        # the best known return: the best cell, or the reference, whichever is higher. The reference is the exact
+        # receding-horizon controller on the convex problems, else a long ICEMPlanner run (10 iterations of 1,024
+        # candidates with the gradient step, about 8,000 evaluations per call)
+        if prob in CONVEX_PEER_PROBLEMS:
+            results[(prob, "reference")] = exact_mpc_trajectory(factory)[0]
+            results[(prob, "reference_kind")] = "exact receding-horizon controller"
+        else:
+            rets = []
+            for seed in range(first_seed, first_seed + seeds):
+                env = factory()
+                torch.manual_seed(seed)
+                planner = ICEMPlanner(env, PEER_HORIZON, 10, 1024, 32, seed=seed, grad_steps=20, init_std=1.0,
+                                      bound_handling="project")
+                rets.append(-closed_loop(env, planner, Meter(PEER_HORIZON), PEER_STEPS)[0])
+            results[(prob, "reference")] = statistics.mean(rets)
+            results[(prob, "reference_kind")] = "long ICEMPlanner run"
+        results[(prob, "best")] = max([results[(prob, "reference")]] + [
+            r["return"] for (p, *_), r in results.items() if p == prob and isinstance(r, dict)])
     return results
 
 
@@ -491,7 +598,8 @@ def report_peers(results, problems, planners, budgets, seeds, first_seed=0):
           f"{PEER_ITERS} iterations, {seeds} seeds ({first_seed}..{first_seed + seeds - 1}); "
           "gap = 1 - return / best known return)\n")
     for prob in problems:
-        print(f"**{prob}**: {PEER_PROBLEMS[prob][1]}; best known return {results[(prob, 'best')]:.4f}\n")
+        print(f"**{prob}**: {PEER_PROBLEMS[prob][1]}; best known return {results[(prob, 'best')]:.5f} "
+              f"(reference, {results[(prob, 'reference_kind')]}: {results[(prob, 'reference')]:.5f})\n")
         print("| budget (evals/call) | " + " | ".join(f"{n} return (gap) | {n} evals, ms/call" for n in planners) + " |")
         print("|---" * (1 + 2 * len(planners)) + "|")
         best = results[(prob, "best")]
@@ -542,6 +650,9 @@ def main():
     parser.add_argument("--quick", action="store_true", help="small grid and 2 seeds (smoke run)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--first-seed", type=int, default=0, help="--peers: seeds first_seed .. first_seed + seeds - 1")
+    parser.add_argument("--regret", action="store_true",
+                        help="--peers: the per-call planning regret on the convex problems instead of closed-loop returns")
+    parser.add_argument("--budgets", type=int, nargs="+", default=None, help="--peers: evaluations per call")
     parser.add_argument("--peers", action="store_true",
                         help="ICEMPlanner against mbrl-lib's and pytorch_icem's iCEM on bounded problems, by budget")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "docs", "figures",
@@ -554,9 +665,15 @@ def main():
         if len(peers) < 3:
             print(f"peer implementations missing ({sorted({'mbrl-icem', 'pytorch-icem'} - set(peers))}): {PEERS_INSTALL}")
         problems = list(PEER_PROBLEMS)
-        budgets = PEER_BUDGETS if not args.quick else (48, 384)
+        budgets = tuple(args.budgets) if args.budgets else PEER_BUDGETS if not args.quick else (48, 384)
+        if any(b < 8 for b in budgets):
+            parser.error(f"--budgets: expected evaluations per call >= 8, got {budgets}")
         seeds = 2 if args.quick else args.seeds
         t = time.perf_counter()
+        if args.regret:
+            planning_regret(list(CONVEX_PEER_PROBLEMS), peers, budgets, seeds, args.first_seed)
+            print(f"total wall time {time.perf_counter() - t:.0f} s (torch threads: {args.threads})")
+            return
         results = run_peers(problems, peers, budgets, seeds, args.first_seed)
         report_peers(results, problems, peers, budgets, seeds, args.first_seed)
         print(f"total wall time {time.perf_counter() - t:.0f} s (torch threads: {args.threads})")
