@@ -658,6 +658,10 @@ def main():
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "docs", "figures",
                                                         "planners_cost_vs_samples.png"))
     args = parser.parse_args()
+    if (args.regret or args.budgets) and not args.peers:
+        parser.error("--regret and --budgets apply to --peers only")
+    if args.seeds < 1:
+        parser.error(f"--seeds: expected at least 1, got {args.seeds}")
     torch.set_num_threads(args.threads)
     if args.peers:
         peers = list(ICEM_VARIANTS) + (["mbrl-icem"] if HAVE_MBRL else []) + (
