@@ -110,3 +110,37 @@ def test_embed_equals_the_forward_embedding(latents, sees_color):
     with torch.no_grad():
         assert torch.allclose(enc.embed(clouds), enc(clouds)[0], atol=1e-6)
         assert torch.allclose(enc.embed(clouds[0]), enc(clouds[0])[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("latents, sees_color", [("deformation", False), ("both", False), ("deformation", True)])
+def test_no_grad_chunks_give_the_single_call_values(latents, sees_color, monkeypatch):
+    # without autograd the encoder takes a few clouds at a time (pointnet.NO_GRAD_CHUNK_POINTS); each cloud is
+    # encoded on its own, so the chunked values are those of one call with autograd on
+    import deformnet_rl.modules.pointnet as pointnet
+
+    torch.manual_seed(0)
+    enc = PointNetEncoder(point_dims=(16, 32), head_dims=(16,), embedding_latents=latents,
+                          geometry_sees_color=sees_color).eval()
+    clouds = torch.rand(2, 7, 50, 6)  # leading batch dims (2, 7)
+    whole = [t.detach() for t in enc(clouds)]
+    raw_whole = enc._raw(clouds).detach()
+    monkeypatch.setattr(pointnet, "NO_GRAD_CHUNK_POINTS", 150)  # 3 clouds per chunk: 5 chunks, the last of 2
+    with torch.no_grad():
+        chunked = enc(clouds)
+        raw_chunked = enc._raw(clouds)
+    for a, b in zip(chunked, whole, strict=True):
+        assert a.shape == b.shape
+        assert torch.allclose(a, b, atol=1e-6)
+    assert raw_chunked.shape == raw_whole.shape and torch.allclose(raw_chunked, raw_whole, atol=1e-6)
+    with torch.no_grad(), pytest.raises(ValueError, match="NaN"):
+        enc(torch.cat([clouds, torch.full((2, 1, 50, 6), float("nan"))], 1))
+
+
+def test_fit_embedding_normalization_returns_the_fitted_embeddings():
+    torch.manual_seed(0)
+    enc = PointNetEncoder(point_dims=(16, 32), head_dims=(16,), embedding_latents="deformation")
+    clouds = torch.rand(6, 80, 6)
+    fitted = enc.fit_embedding_normalization(clouds)
+    with torch.no_grad():
+        assert torch.allclose(fitted, enc.embed(clouds), atol=1e-6)
+    assert abs(float(fitted.mean())) < 1e-5 and abs(float(fitted.pow(2).mean().sqrt()) - 1) < 1e-4

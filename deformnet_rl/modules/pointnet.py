@@ -89,6 +89,14 @@ class PointNetEncoderConfig:
     an xyz-only trunk, so lighting cannot leak into the deformation latent (see module docstring)."""
 
 
+# Without autograd (re-encoding a replay buffer, diagnostics, planning) the encoder takes the clouds a few at a
+# time, about this many points per chunk. The last point layer's activation is (points x 1024) floats and its bias
+# add, LayerNorm and max-pool are memory-bound: 4,096 points (16 MiB) stay in this CPU's 32 MiB last-level cache,
+# 65,536 (64 clouds of 1,024, 256 MiB) do not. benchmarks/encoder.py measures it (360 clouds of 1,024 points:
+# 1.23 s against 2.14 s by 64 clouds, the same embeddings to the bit; 1.39x at 2,048 points).
+NO_GRAD_CHUNK_POINTS = 4096
+
+
 def _point_mlp(in_dim: int, dims: tuple[int, ...]) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i, d in enumerate(dims):
@@ -188,7 +196,28 @@ class PointNetEncoder(nn.Module):
         # symmetric max over points: the permutation invariance of PointNet (Qi et al., section 4.2)
         return torch.relu(features.amax(dim=-2))
 
+    def _in_chunks(self, fn, point_cloud: torch.Tensor):
+        """``fn(point_cloud)``, by chunks of about ``NO_GRAD_CHUNK_POINTS`` points when autograd is off.
+
+        Each cloud is encoded on its own, so the result is the one of a single call (the chunks only bound the
+        working set). With autograd on (training) it is one call, whose graph backward needs anyway.
+        """
+        if torch.is_grad_enabled() or not isinstance(point_cloud, torch.Tensor) or point_cloud.ndim < 3:
+            return fn(point_cloud)
+        lead, tail = point_cloud.shape[:-2], point_cloud.shape[-2:]
+        per = max(1, NO_GRAD_CHUNK_POINTS // max(1, tail[0]))
+        flat = point_cloud.reshape(-1, *tail)
+        if flat.shape[0] <= per:
+            return fn(point_cloud)
+        parts = [fn(chunk) for chunk in flat.split(per)]
+        if isinstance(parts[0], tuple):
+            return tuple(torch.cat(p).reshape(*lead, *p[0].shape[1:]) for p in zip(*parts, strict=True))
+        return torch.cat(parts).reshape(*lead, *parts[0].shape[1:])
+
     def forward(self, point_cloud: torch.Tensor):
+        return self._in_chunks(self._forward, point_cloud)
+
+    def _forward(self, point_cloud: torch.Tensor):
         pc = validate_point_cloud(point_cloud)
         xyz = (pc[..., :3] - self.position_center.to(pc.dtype)) / self.config.position_scale
         rgb = pc[..., 3:]
@@ -213,30 +242,37 @@ class PointNetEncoder(nn.Module):
         """The embedding before standardisation; ``e_d`` alone (without the appearance trunk) when it is."""
         if self.config.embedding_latents != "deformation" or self.appearance_trunk is None:
             return self._raw_embedding(*self(point_cloud)[1:])
+        return self._in_chunks(self._raw_deformation, point_cloud)
+
+    def _raw_deformation(self, point_cloud: torch.Tensor) -> torch.Tensor:
         pc = validate_point_cloud(point_cloud)
         xyz = (pc[..., :3] - self.position_center.to(pc.dtype)) / self.config.position_scale
         return self.deformation_head(self._pool(self.trunk(xyz)))
 
     @torch.no_grad()
-    def fit_embedding_normalization(self, point_clouds: torch.Tensor, chunk: int = 64) -> None:
+    def fit_embedding_normalization(self, point_clouds: torch.Tensor) -> torch.Tensor:
         """Standardise ``embedding`` over these clouds: per-entry mean removed, one global scale (the RMS
         deviation) so that distances keep their geometry. ``e_d``/``e_a`` (what the NeRF decodes) are
         unchanged; :meth:`latents_from_embedding` undoes it.
 
         Args:
             point_clouds: ``(B, N, 6)`` with B >= 2 (e.g. every frame of the replay buffer).
+
+        Returns:
+            ``(B, embedding_dim)``: the clouds' embeddings under the fitted standardisation, equal to
+            ``embed(point_clouds)`` after this call (so a caller that needs both encodes once).
         """
         if point_clouds.ndim != 3 or point_clouds.shape[0] < 2:
             raise ValueError(f"fit_embedding_normalization: expected (B >= 2, N, 6) clouds, got {tuple(point_clouds.shape)}")
         was = self.training
         self.eval()
-        raw = torch.cat([self._raw(point_clouds[i:i + chunk])
-                         for i in range(0, len(point_clouds), chunk)])
+        raw = self._raw(point_clouds)
         self.train(was)
         loc = raw.mean(0)
         scale = (raw - loc).pow(2).mean().sqrt().clamp_min(1e-8)
         self.embedding_loc.copy_(loc)
         self.embedding_scale.copy_(scale)
+        return (raw - self.embedding_loc) / self.embedding_scale
 
     def latents_from_embedding(self, embedding: torch.Tensor):
         """``(e_d, e_a)`` of a (possibly predicted) standardised ``embedding``, for the NeRF to decode;

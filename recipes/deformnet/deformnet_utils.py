@@ -761,33 +761,34 @@ def make_replay_buffer(cfg: DictConfig, output_dir: Path, shares: int = 1
 
 
 @torch.no_grad()
-def refresh_embeddings(buffer: TensorDictReplayBuffer, encoder: PointNetEncoder, chunk: int = 64) -> None:
+def refresh_embeddings(buffer: TensorDictReplayBuffer, encoder: PointNetEncoder, chunk: int = 256) -> None:
     """Re-encode every stored frame (current, next and goal clouds) with the current encoder, after
     fitting its embedding standardisation to the stored clouds.
 
     The dynamics model trains on stored embeddings (encoder frozen, paper Sec. III-C); refreshing them on a
-    schedule keeps them in step with the newest encoder without encoding every sampled batch.
+    schedule keeps them in step with the newest encoder without encoding every sampled batch. Each cloud is
+    encoded once (the current clouds' embeddings come out of the standardisation's fit), ``chunk`` frames are
+    read at a time, and only the three embedding entries are written back.
     """
     storage = buffer.storage
     n = len(storage)
     was_training = encoder.training
     encoder.eval()
-    clouds = ("point_cloud", "goal_point_cloud", ("next", "point_cloud"))
+    current = None
     if n >= 2:
-        encoder.fit_embedding_normalization(storage[torch.arange(n)]["point_cloud"])
+        current = encoder.fit_embedding_normalization(storage[torch.arange(n)]["point_cloud"])
     for start in range(0, n, chunk):
         idx = torch.arange(start, min(n, start + chunk))
         td = storage[idx]
         update = TensorDict(
             {
-                "embedding": encoder.embed(td["point_cloud"]),
+                "embedding": encoder.embed(td["point_cloud"]) if current is None else current[idx],
                 "goal_embedding": encoder.embed(td["goal_point_cloud"]),
                 ("next", "embedding"): encoder.embed(td["next", "point_cloud"]),
             },
             batch_size=[len(idx)],
         )
-        td.update(update)
-        storage.set(idx, td.exclude(*clouds), set_cursor=False)  # in place; the clouds are unchanged
+        storage.set(idx, update, set_cursor=False)  # in place: the other entries are left as they are
     encoder.train(was_training)
 
 
