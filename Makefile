@@ -12,9 +12,6 @@ EXTRAS ?= dev,genesis,ray
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libglu1-mesa libosmesa6 libusb-1.0-0
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 PYTEST_ARGS ?=
-# --no-compile: no bytecode for every installed file at install time (Python writes it for what it imports):
-# the venv built in 58 s instead of 117 s on this 2-core machine (2026-12-21, pip's cache warm).
-PIP_FLAGS ?= --no-compile
 
 .PHONY: setup system-deps venv quickstart test lint bench bench-peers clean
 
@@ -29,9 +26,9 @@ system-deps:
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PIP) install -q $(PIP_FLAGS) --upgrade pip
-	$(PIP) install -q $(PIP_FLAGS) "$(TORCH_SPEC)"
-	$(PIP) install -q $(PIP_FLAGS) -e ".[$(EXTRAS)]"
+	$(PIP) install -q --upgrade pip
+	$(PIP) install -q "$(TORCH_SPEC)"
+	$(PIP) install -q -e ".[$(EXTRAS)]"
 	touch $@
 
 venv: $(VENV)/.installed

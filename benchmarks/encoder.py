@@ -12,7 +12,9 @@ Usage::
     .venv/bin/python benchmarks/encoder.py                      # 360 clouds of 1,024 points, 3 repeats
     .venv/bin/python benchmarks/encoder.py --clouds 700 --points 2048
 
-Measured 2026-12-21 on the idle 2-core machine (sgemm ~175 GFLOP/s): see the README's measured-figures table.
+Measured 2026-12-21 on the idle 2-core machine (2 threads): 1.23 s against 2.14 s (1.74x), the embeddings the same
+to the bit; 180 clouds of 2,048 points 1.39x. In the quickstart it does not show: 12 min 3 s against 12 min 1 s back
+to back (README, "Two commands").
 """
 from __future__ import annotations
 
