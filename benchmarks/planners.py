@@ -23,7 +23,9 @@ planner call split into model compute (world-model forward calls), TorchRL rollo
 ``docs/figures/planners_cost_vs_samples.png``.
 
 ``--peers``: ICEMPlanner (its defaults, ``bound_handling="project", init_std=1.0``, and ``icem-bounded``:
-``project``, ``init_std=2.0``, ``init_mean=0.0``, ``warm_init_std=0.5``, ``noise_beta=3``) beside mbrl-lib's
+``project``, ``init_std=1.25``, ``init_mean=0.0``, ``warm_init_std=0.5``, ``noise_beta=3``, ``noise_edge_power="full"``,
+``population_decay=1.0``, ``keep_elites_fraction=0.5``, ``alpha=0.05``, ``elite_std_correction=1``,
+``shift_tail="prior"``) beside mbrl-lib's
 ``ICEMOptimizer`` and pytorch_icem's ``iCEM`` (``make bench-peers`` installs both), closed loop for 12 MPC
 steps with horizon 10 and 4 iterations per call, on four problems with asymmetric action bounds whose
 optimum sits on a bound, at 48 to 3,072 trajectory evaluations per call (each planner's population chosen
@@ -37,8 +39,8 @@ Usage::
     .venv/bin/python benchmarks/planners.py              # both problems, 5 seeds
     .venv/bin/python benchmarks/planners.py --quick      # a smaller grid, 2 seeds, for a smoke run
     .venv/bin/python benchmarks/planners.py --peers      # against mbrl-lib and pytorch_icem (~3 min)
-    .venv/bin/python benchmarks/planners.py --peers --first-seed 5   # the same on held-out seeds 5-9
-    .venv/bin/python benchmarks/planners.py --peers --seeds 20 --first-seed 5   # 20 held-out seeds (~17 min)
+    .venv/bin/python benchmarks/planners.py --peers --first-seed 25   # the same on held-out seeds 25-29
+    .venv/bin/python benchmarks/planners.py --peers --seeds 20 --first-seed 25   # 20 held-out seeds (~9 min)
     .venv/bin/python benchmarks/planners.py --peers --regret --budgets 768 --seeds 10 --first-seed 5
 
 ``--regret``: on the three convex problems, each planner is fed the exact receding-horizon controller's states in
@@ -425,10 +427,11 @@ def _evaluations_per_call(name, population):
         pops = [math.ceil(max(population * 1.25 ** -i, 2 * k)) for i in range(PEER_ITERS)]
         # kept (shifted) elites re-evaluated every iteration but the last, which adds the mean instead
         return sum(pops) + kept * (PEER_ITERS - 1) + 1
-    kept = math.ceil(0.3 * k)
-    pops = [min(population, max(int(population * 1.25 ** -i), 2 * k)) for i in range(PEER_ITERS)]
-    # the gradient step rolls its candidates out once per step and once more to score the last step
     variant = ICEM_VARIANTS.get(name, {})
+    kept = math.ceil(variant.get("keep_elites_fraction", 0.3) * k)
+    decay = variant.get("population_decay", 1.25)
+    pops = [min(population, max(int(population * decay ** -i), 2 * k)) for i in range(PEER_ITERS)]
+    # the gradient step rolls its candidates out once per step and once more to score the last step
     grad = (variant.get("grad_steps", 0) + 1) * variant.get("grad_candidates", 1) if variant.get("grad_steps") else 0
     return sum(pops) + kept + grad  # shifted elites at the first iteration; later kept elites are not re-simulated
 
@@ -437,11 +440,15 @@ def _population_for(name, budget):
     return min(range(2, budget + 1), key=lambda n: (abs(_evaluations_per_call(name, n) - budget), n))
 
 
-# icem-bounded: chosen on this benchmark's seeds 0-4 from 24 settings (README "Bounds"); check it on held-out
-# seeds with --first-seed 5.
+# icem-bounded: chosen on seeds 5-24 (docs/benchmarks/planners_peers.md, 2026-12-21 session 41): pytorch_icem's
+# population schedule, momentum, kept elites, Bessel-corrected elite std and prior tail, with the noise spectrum of
+# the colorednoise package, beside this project's wider cold start (init_std 1.25, warm 0.5). Held-out check:
+# --seeds 20 --first-seed 25 and --first-seed 45.
 ICEM_VARIANTS = {"icem": {}, "icem-project": {"bound_handling": "project", "init_std": 1.0},
-                 "icem-bounded": {"bound_handling": "project", "init_std": 2.0, "init_mean": 0.0,
-                                  "warm_init_std": 0.5, "noise_beta": 3.0}}
+                 "icem-bounded": {"bound_handling": "project", "init_std": 1.25, "init_mean": 0.0,
+                                  "warm_init_std": 0.5, "noise_beta": 3.0, "noise_edge_power": "full",
+                                  "population_decay": 1.0, "keep_elites_fraction": 0.5, "alpha": 0.05,
+                                  "elite_std_correction": 1, "shift_tail": "prior"}}
 
 
 def make_peer(name, env, population, seed):

@@ -107,6 +107,34 @@ def test_colored_noise_is_reproducible_from_its_generator_only():
     assert not torch.equal(a, c)
 
 
+@pytest.mark.parametrize("samples", [10, 9])
+def test_colored_noise_full_edge_power_puts_the_power_law_into_the_dc_and_nyquist_bins(samples):
+    g = torch.Generator().manual_seed(0)
+    half = colored_noise(3.0, (40000, samples), generator=g, dtype=torch.float64)
+    full = colored_noise(3.0, (40000, samples), generator=g, dtype=torch.float64, edge_power="full")
+    assert abs(float(half.var()) - 1.0) < 0.03 and abs(float(full.var()) - 1.0) < 0.03
+    # the expected power per Fourier bin follows the power law (f clipped to 1 / T) up to one common factor,
+    # for every bin with "full" and for every bin but the real-only ones with "half"
+    f = torch.fft.rfftfreq(samples, dtype=torch.float64).clamp_min(1.0 / samples)
+    law = f ** -3.0
+    for x, edges in ((full, 1.0), (half, 0.5)):
+        ratio = torch.fft.rfft(x, dim=-1).abs().pow(2).mean(0) / law
+        ratio = ratio / ratio[1]
+        expected = torch.ones_like(ratio)
+        expected[0] = edges
+        if samples % 2 == 0:
+            expected[-1] = edges
+        assert torch.allclose(ratio, expected, rtol=0.06), (edges, ratio)
+
+
+def test_colored_noise_half_edge_power_is_the_default():
+    a = colored_noise(2.0, (3, 10), generator=torch.Generator().manual_seed(5))
+    b = colored_noise(2.0, (3, 10), generator=torch.Generator().manual_seed(5), edge_power="half")
+    assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="edge_power"):
+        colored_noise(2.0, (3, 10), edge_power="double")
+
+
 def test_colored_noise_rejects_negative_exponent():
     with pytest.raises(ValueError, match="beta"):
         colored_noise(-1.0, (2, 5))
@@ -334,6 +362,39 @@ def test_warm_start_shifts_mean_and_elites_by_one_step():
     assert bool((elites[:, -1] >= LOW).all() and (elites[:, -1] <= HIGH).all())
 
 
+def test_prior_shift_tail_restarts_the_new_step_from_the_cold_start_mean():
+    env = _asym_point_mass()
+    planner = ICEMPlanner(env, 6, 2, 20, 4, keep_elites_fraction=0.5, seed=0, init_mean=0.0, shift_tail="prior",
+                          warm_init_std=0.25)
+    planner(env.reset())
+    warm = {k: v.clone() for k, v in planner._warm.items() if torch.is_tensor(v)}
+    mean, _, elites = planner._initial_distribution(env.reset(), torch.Size([]))
+    assert torch.equal(mean[:-1], warm["mean"][1:])
+    assert torch.equal(mean[-1], torch.zeros(2))
+    assert torch.equal(elites[:, :-1], warm["elites"][:2, 1:])
+    # the new steps of many draws scatter around zero with the warm std, 0.25 of the half-range
+    tails = torch.stack([planner._initial_distribution(env.reset(), torch.Size([]))[2][:, -1] for _ in range(2000)])
+    half = (HIGH - LOW) / 2
+    assert torch.allclose(tails.reshape(-1, 2).mean(0), torch.zeros(2), atol=0.02)
+    assert torch.allclose(tails.reshape(-1, 2).std(0), 0.25 * half, rtol=0.05)
+
+
+def test_elite_std_correction_is_bessels():
+    env = _asym_point_mass()
+    seen = {}
+    for c in (0, 1):
+        planner = ICEMPlanner(env, 6, 2, 20, 4, seed=0, alpha=0.0, elite_std_correction=c)
+        stds = []
+        sample = planner._sample
+        planner._sample = lambda mean, std, num, _s=sample, _l=stds: (_l.append(std.clone()), _s(mean, std, num))[1]
+        planner(env.reset())
+        seen[c] = stds
+    # the first iteration draws the same samples; the second samples with the elites' std, which (momentum 0)
+    # is sqrt(K / (K - 1)) times larger with the correction
+    assert torch.equal(seen[0][0], seen[1][0])
+    assert torch.allclose(seen[1][1], seen[0][1] * (4 / 3) ** 0.5)
+
+
 def test_reset_and_batch_shape_change_discard_the_warm_start():
     env = _asym_point_mass()
     planner = ICEMPlanner(env, 6, 2, 20, 4, seed=0)
@@ -524,6 +585,10 @@ def test_drop_in_for_cem_planner_signature():
         ((5, 2, 8, 2), {"bound_handling": "reflect"}, "bound_handling"),
         ((5, 2, 8, 2), {"grad_optimizer": "lbfgs"}, "grad_optimizer"),
         ((5, 2, 8, 2), {"grad_candidates": 3}, "grad_candidates"),
+        ((5, 2, 8, 2), {"noise_edge_power": "double"}, "noise_edge_power"),
+        ((5, 2, 8, 2), {"shift_tail": "zero"}, "shift_tail"),
+        ((5, 2, 8, 2), {"elite_std_correction": 2}, "elite_std_correction"),
+        ((5, 2, 8, 1), {"elite_std_correction": 1}, "top_k >= 2"),
     ],
 )
 def test_icem_rejects_bad_arguments(args, kwargs, match):

@@ -40,8 +40,19 @@ def test_population_for_counts_the_gradient_rollouts():
     bench = _benchmark()
     bench.ICEM_VARIANTS["with-grad"] = {"grad_steps": 3}
     try:
-        plain = bench._evaluations_per_call("icem-bounded", 100)
+        plain = bench._evaluations_per_call("icem", 100)
         assert bench._evaluations_per_call("with-grad", 100) == plain + 4  # 3 steps + the scoring rollout
-        assert bench._population_for("with-grad", 384) < bench._population_for("icem-bounded", 384) + 1
+        assert bench._population_for("with-grad", 384) < bench._population_for("icem", 384) + 1
     finally:
         del bench.ICEM_VARIANTS["with-grad"]
+
+
+def test_evaluations_per_call_is_what_each_variant_evaluates_once_warm():
+    bench = _benchmark()
+    for name in ("icem", "icem-bounded"):  # the reference schedule, and a flat one keeping half the elites
+        env = bench.PEER_PROBLEMS["point_mass_asym"][0]()
+        planner = bench.make_peer(name, env, 100, seed=0)
+        td = env.reset()
+        planner(td.clone())
+        planner(td.clone())
+        assert planner.last_num_trajectories == bench._evaluations_per_call(name, 100), name

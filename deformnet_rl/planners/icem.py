@@ -33,6 +33,7 @@ def colored_noise(
     generator: torch.Generator | None = None,
     device: torch.device | str | None = None,
     dtype: torch.dtype = torch.float32,
+    edge_power: str = "half",
 ) -> torch.Tensor:
     """Gaussian noise with power spectral density ``S(f) ~ 1 / f**beta`` along the last dimension.
 
@@ -51,6 +52,13 @@ def colored_noise(
         shape (sequence of int): output shape; the last dimension ``T`` is the correlated (time) axis.
         generator (torch.Generator, optional): source of randomness; defaults to torch's global one.
         device, dtype: of the output; defaults ``generator``'s device (or CPU) and ``float32``.
+        edge_power (str): the power of the two real-only Fourier coefficients, zero frequency (a shift of
+            the whole sequence) and, for even ``T``, Nyquist. ``"half"`` (default): their real part is drawn
+            with the power law's scale, so they carry half the power of a complex coefficient at the same
+            frequency. ``"full"``: the real part is scaled by ``sqrt(2)``, so they carry the full power
+            of the power law, as in the ``colorednoise`` package that the reference iCEM code and
+            pytorch_icem use. Either way the output has unit variance. For ``beta = 3`` and ``T = 10``,
+            ``"full"`` puts about a third more of the variance into shifts of the whole sequence.
 
     Returns:
         Tensor of ``shape``, zero mean, unit variance per entry.
@@ -71,13 +79,15 @@ def colored_noise(
     shape = tuple(int(s) for s in shape)
     if len(shape) == 0 or any(s < 1 for s in shape):
         raise ValueError(f"shape: expected a non-empty shape of positive sizes, got {shape}")
+    if edge_power not in ("half", "full"):
+        raise ValueError(f"edge_power: expected 'half' or 'full', got {edge_power!r}")
     if device is None:
         device = generator.device if generator is not None else "cpu"
     samples = shape[-1]
     if beta == 0 or samples == 1:
         # A flat spectrum (or a single time step, which has no spectrum) is plain white noise.
         return torch.randn(shape, generator=generator, device=device, dtype=dtype)
-    scale_re, scale_im, sigma = _power_law_spectrum(float(beta), samples, str(torch.device(device)))
+    scale_re, scale_im, sigma = _power_law_spectrum(float(beta), samples, str(torch.device(device)), edge_power)
     coef_shape = (*shape[:-1], scale_re.numel())
     sr = torch.randn(coef_shape, generator=generator, device=device, dtype=torch.float64) * scale_re
     si = torch.randn(coef_shape, generator=generator, device=device, dtype=torch.float64) * scale_im
@@ -86,7 +96,9 @@ def colored_noise(
 
 
 @functools.lru_cache(maxsize=64)
-def _power_law_spectrum(beta: float, samples: int, device: str) -> tuple[torch.Tensor, torch.Tensor, float]:
+def _power_law_spectrum(
+    beta: float, samples: int, device: str, edge_power: str = "half"
+) -> tuple[torch.Tensor, torch.Tensor, float]:
     """Per-frequency std of the real and imaginary Fourier parts, and the output's theoretical std.
 
     Cached: a planner draws noise of the same length every iteration, and these small ops cost as much
@@ -95,16 +107,25 @@ def _power_law_spectrum(beta: float, samples: int, device: str) -> tuple[torch.T
     # float64: f**(-beta/2) spans many decades for large beta.
     f = torch.fft.rfftfreq(samples, device=device, dtype=torch.float64)
     scale = f.clamp_min(1.0 / samples) ** (-beta / 2.0)
-    w = scale[1:].clone()
-    w[-1] *= (1 + (samples % 2)) / 2.0  # the f = +-0.5 component appears once when T is even
-    # Unlike the reference normalisation (2 sqrt(sum w^2) / T), the DC term, which is sampled too, is
-    # counted, so the variance is exactly 1 (the reference gives 1.15 for beta = 2, T = 64).
-    sigma = float(torch.sqrt(scale[0] ** 2 + 4.0 * (w**2).sum()) / samples)
     scale_im = scale.clone()
     scale_im[0] = 0  # the DC coefficient of a real signal is real
-    if samples % 2 == 0:
-        scale_im[-1] = 0  # so is the Nyquist coefficient
-    return scale, scale_im, sigma
+    real_only = [0] + ([scale.numel() - 1] if samples % 2 == 0 else [])  # so is the Nyquist coefficient
+    scale_re = scale.clone()
+    if edge_power == "full":
+        scale_re[real_only] *= math.sqrt(2.0)
+    scale_im[real_only] = 0
+    # Var(y_t) = (E|DC|^2 + 2 sum over the complex bins of E|X_k|^2 + E|Nyquist|^2) / T^2. Unlike the reference
+    # normalisation (2 sqrt(sum w^2) / T, the DC term left out), every sampled term is counted, so the variance
+    # is exactly 1 (the reference gives 1.15 for beta = 2, T = 64).
+    if edge_power == "half":
+        w = scale[1:].clone()
+        w[-1] *= (1 + (samples % 2)) / 2.0  # the f = +-0.5 component appears once when T is even
+        sigma = float(torch.sqrt(scale[0] ** 2 + 4.0 * (w**2).sum()) / samples)
+    else:
+        weight = torch.full_like(scale, 4.0)  # a complex bin: E|X_k|^2 = 2 scale^2, counted at +-f
+        weight[real_only] = 1.0
+        sigma = float(torch.sqrt((weight * scale_re**2).sum()) / samples)
+    return scale_re, scale_im, sigma
 
 
 class _ActionSequenceSetter:
@@ -200,6 +221,10 @@ class ICEMPlanner(MPCPlannerBase):
         noise_beta (float): coloured-noise exponent along time. Default ``2.0``: mbrl-lib's iCEM examples
             (``pets_icem_cartpole.yaml``, ``diagnostics/control_env.py``) and the reference code's
             humanoid setting; the reference code uses 0.25 to 3.0 per task (``settings/*/i-cem-blitz.json``).
+        noise_edge_power (str): ``"half"`` (default) or ``"full"``: the power of the coloured noise's
+            zero-frequency and Nyquist coefficients (see :func:`colored_noise`); ``"full"`` is the spectrum of
+            the ``colorednoise`` package that the reference code and pytorch_icem draw from, with more of the
+            variance in shifts of the whole sequence.
         population_decay (float): ``gamma >= 1`` in ``N_i = N gamma^-i``. Default ``1.25`` (reference
             ``factor_decrease_num``).
         keep_elites_fraction (float): fraction of elites carried over, in ``[0, 1]``. Default ``0.3``
@@ -222,6 +247,14 @@ class ICEMPlanner(MPCPlannerBase):
             and executed, the mean and std are fitted to the unclipped elites (as pytorch_icem, which clips
             in its dynamics), and the mean may pass a bound by at most the initial std. An optimum on a
             bound is then reached by moving the mean past it rather than by shrinking the std against it.
+        shift_tail (str): the new last step of a warm start. ``"repeat"`` (default, reference
+            ``compute_new_mean``): the shifted mean repeats its old last step, and each shifted elite's new step
+            is drawn from the warm distribution. ``"prior"`` (pytorch_icem's shift): the mean's new step is the
+            cold-start mean ``init_mean`` and each elite's new step is white noise around it with the warm std:
+            a step nothing has been learnt about restarts from the prior.
+        elite_std_correction (int): ``0`` (default, the population std of the elites, as the reference code's
+            ``np.std``) or ``1`` (Bessel's correction, as pytorch_icem's ``torch.std``; needs ``top_k >= 2``):
+            the std shrinks by ``sqrt((K - 1) / K)`` less per iteration.
         shift_elites (bool): reuse the previous call's elites, shifted. Default ``True`` (reference).
         use_mean_actions (bool): evaluate the mean at the last iteration. Default ``True`` (reference).
         execute (str): ``"best"`` (default, reference) or ``"mean"``.
@@ -278,6 +311,7 @@ class ICEMPlanner(MPCPlannerBase):
         action_key: NestedKey = "action",
         *,
         noise_beta: float = 2.0,
+        noise_edge_power: str = "half",
         population_decay: float = 1.25,
         keep_elites_fraction: float = 0.3,
         alpha: float = 0.1,
@@ -285,6 +319,8 @@ class ICEMPlanner(MPCPlannerBase):
         init_mean: float | Sequence[float] | torch.Tensor | None = None,
         warm_init_std: float | None = None,
         bound_handling: str = "clip",
+        shift_tail: str = "repeat",
+        elite_std_correction: int = 0,
         shift_elites: bool = True,
         use_mean_actions: bool = True,
         execute: str = "best",
@@ -318,6 +354,14 @@ class ICEMPlanner(MPCPlannerBase):
             raise ValueError(f"init_std: expected a positive fraction of the half-range, got {init_std!r}")
         if warm_init_std is not None and not (math.isfinite(warm_init_std) and warm_init_std > 0):
             raise ValueError(f"warm_init_std: expected None or a positive fraction of the half-range, got {warm_init_std!r}")
+        if noise_edge_power not in ("half", "full"):
+            raise ValueError(f"noise_edge_power: expected 'half' or 'full', got {noise_edge_power!r}")
+        if shift_tail not in ("repeat", "prior"):
+            raise ValueError(f"shift_tail: expected 'repeat' or 'prior', got {shift_tail!r}")
+        if elite_std_correction not in (0, 1) or isinstance(elite_std_correction, bool):
+            raise ValueError(f"elite_std_correction: expected 0 or 1, got {elite_std_correction!r}")
+        if elite_std_correction == 1 and top_k < 2:
+            raise ValueError("elite_std_correction=1 needs top_k >= 2 (the std of one elite with Bessel's correction is NaN)")
         if bound_handling not in ("clip", "project"):
             raise ValueError(f"bound_handling: expected 'clip' or 'project', got {bound_handling!r}")
         if execute not in ("best", "mean"):
@@ -335,6 +379,9 @@ class ICEMPlanner(MPCPlannerBase):
         if return_threshold is not None and math.isnan(return_threshold):
             raise ValueError("return_threshold: expected a number or None, got NaN")
         self.noise_beta = float(noise_beta)
+        self.noise_edge_power = noise_edge_power
+        self.shift_tail = shift_tail
+        self.elite_std_correction = int(elite_std_correction)
         self.population_decay = float(population_decay)
         self.keep_elites_fraction = float(keep_elites_fraction)
         self.alpha = float(alpha)
@@ -421,6 +468,7 @@ class ICEMPlanner(MPCPlannerBase):
             generator=self._generator,
             device=mean.device,
             dtype=mean.dtype,
+            edge_power=self.noise_edge_power,
         )
         eps = eps.transpose(-1, -2).reshape(*batch, num, self.planning_horizon, *self._action_shape)
         samples = mean.unsqueeze(len(batch)) + std.unsqueeze(len(batch)) * eps
@@ -549,14 +597,28 @@ class ICEMPlanner(MPCPlannerBase):
             valid = ~is_init.reshape(batch)
         vmask = valid.reshape(*batch, *([1] * (1 + a_nd)))
         time_dim = len(batch)
-        # Shift by one step; the new last step repeats the old one (reference ``compute_new_mean``).
-        shifted = torch.cat([warm["mean"].narrow(time_dim, 1, H - 1), warm["mean"].narrow(time_dim, H - 1, 1)], time_dim)
+        # Shift by one step; the new last step repeats the old one (reference ``compute_new_mean``) or, with
+        # shift_tail="prior", restarts from the cold-start mean (pytorch_icem's shift, its prior being zero).
+        if self.shift_tail == "repeat":
+            tail_mean = warm["mean"].narrow(time_dim, H - 1, 1)
+        else:
+            tail_mean = center.narrow(time_dim, H - 1, 1)
+        shifted = torch.cat([warm["mean"].narrow(time_dim, 1, H - 1), tail_mean], time_dim)
         mean = torch.where(vmask, shifted, center)
         std = torch.where(vmask, (self.warm_init_std * (self._high - self._low) / 2).expand_as(std0), std0)
         elites = None
         if self.shift_elites and self.num_kept_elites > 0:
             prev = warm["elites"].narrow(len(batch), 0, self.num_kept_elites)
-            tail = self._sample(mean, std, self.num_kept_elites).narrow(time_dim + 1, H - 1, 1)
+            if self.shift_tail == "repeat":
+                tail = self._sample(mean, std, self.num_kept_elites).narrow(time_dim + 1, H - 1, 1)
+            else:
+                # one new step per elite, white noise around the prior mean with the warm std
+                step_std = std.narrow(time_dim, H - 1, 1).unsqueeze(time_dim)
+                step_mean = center.narrow(time_dim, H - 1, 1).unsqueeze(time_dim)
+                noise = torch.randn((*batch, self.num_kept_elites, 1, *self._action_shape),
+                                    generator=self._generator, device=center.device, dtype=center.dtype)
+                tail = step_mean + step_std * noise
+                tail = tail if self.bound_handling == "project" else self._clip(tail)
             shifted_e = torch.cat([prev.narrow(time_dim + 1, 1, H - 1), tail], time_dim + 1)
             # Elements that were just reset get fresh samples instead of stale elites.
             fresh = self._sample(center, std0, self.num_kept_elites)
@@ -618,7 +680,7 @@ class ICEMPlanner(MPCPlannerBase):
             elite_ret = returns.gather(k_dim, idx)
             # Momentum update of the sampling distribution (reference ``update_distributions``).
             new_mean = elites.mean(k_dim)
-            new_std = elites.std(k_dim, correction=0)
+            new_std = elites.std(k_dim, correction=self.elite_std_correction)
             mean = self._limit_mean(self.alpha * mean + (1 - self.alpha) * new_mean)
             std = self.alpha * std + (1 - self.alpha) * new_std
             improved = top_ret.select(k_dim, 0) > best_ret
