@@ -55,6 +55,8 @@ def test_added_key_is_rejected_by_validation():
         ("planning.objective=distance", "planning.objective: expected one of"),
         ("planning.bound_handling=wrap", "planning.bound_handling: expected one of"),
         ("planning.init_std=0", "planning.init_std: expected a positive fraction"),
+        ("planning.noise_edge_power=double", "planning.noise_edge_power: expected one of"),
+        ("planning.noise_beta=-1", "planning.noise_beta: expected a finite coloured-noise exponent"),
         ("train_block=0", "train_block: expected a positive integer"),
         ("dynamics.lambda_kl=-0.5", "dynamics.lambda_kl: expected a number >= 0"),
         ("dynamics.lambda_embedding=-1", "dynamics.lambda_embedding: expected a number >= 0"),
@@ -165,6 +167,16 @@ def test_the_stop_gate_is_on_by_default_and_off_for_checkpoints_written_before_i
         long = compose(config_name="nerf_dy", overrides=["preset=cpu_long", "task=pinch"])
     assert long.planning.stop_margin is None and long.planning.stop_check is False
     validate_config(long)
+
+
+def test_planner_noise_keys_default_to_icems_and_old_checkpoints_get_them():
+    cfg = _compose([])
+    assert cfg.planning.noise_beta == 2.0 and cfg.planning.noise_edge_power == "half"  # ICEMPlanner's defaults
+    saved = OmegaConf.to_container(_compose(["task=synthetic_poke"]), resolve=True)
+    saved["planning"].pop("noise_beta")
+    saved["planning"].pop("noise_edge_power")  # written before the keys existed
+    old = checkpoint_config({"config": saved})
+    assert old.planning.noise_beta == 2.0 and old.planning.noise_edge_power == "half"
 
 
 def test_decode_initial_is_a_checked_bool_and_false_for_checkpoints_written_before_it():

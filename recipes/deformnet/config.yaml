@@ -132,6 +132,8 @@ planning:
   gradient_steps: 2          # iCEM gradient refinement (0: off)
   init_std: 0.5              # iCEM initial std, fraction of the action half-range (ICEMPlanner's init_std)
   bound_handling: clip       # clip | project: how iCEM's samples meet the action bounds (ICEMPlanner)
+  noise_beta: 2.0            # iCEM's coloured-noise exponent along the plan (ICEMPlanner's noise_beta)
+  noise_edge_power: half     # half | full: the noise spectrum's zero-frequency and Nyquist power (ICEMPlanner)
   return_threshold: null     # stop planning early once the predicted return exceeds it
   particles: 1               # rollouts of each candidate through the stochastic RSSM, averaged (PETS's
                              # particles; ICEMPlanner's num_particles): a candidate whose outcome the model is

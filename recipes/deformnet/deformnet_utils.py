@@ -163,6 +163,7 @@ def validate_config(cfg: DictConfig) -> None:
         "planning.objective": ("sum", "terminal", "embedding_distance"),
         "planning.imagine_mode": ("sample", "mode"),
         "planning.bound_handling": ("clip", "project"),
+        "planning.noise_edge_power": ("half", "full"),
         "dynamics.embedding_latents": ("deformation", "both"),
         "dynamics.model": ("rssm", "ensemble"),
         "train_order": ("interleaved", "sequential"),
@@ -232,6 +233,9 @@ def validate_config(cfg: DictConfig) -> None:
     init_std = cfg.planning.init_std
     if not isinstance(init_std, (int, float)) or isinstance(init_std, bool) or not init_std > 0:
         raise ValueError(f"planning.init_std: expected a positive fraction of the action half-range, got {init_std!r}")
+    beta = cfg.planning.noise_beta
+    if not isinstance(beta, (int, float)) or isinstance(beta, bool) or not (math.isfinite(beta) and beta >= 0):
+        raise ValueError(f"planning.noise_beta: expected a finite coloured-noise exponent >= 0, got {beta!r}")
     if cfg.dynamics.relabel_fraction + cfg.dynamics.future_relabel_fraction > 1:
         raise ValueError("dynamics.relabel_fraction + dynamics.future_relabel_fraction: expected at most 1, got "
                          f"{cfg.dynamics.relabel_fraction + cfg.dynamics.future_relabel_fraction}")
@@ -459,7 +463,7 @@ def make_planner(cfg: DictConfig, world_model: DeformNetWorldModel | LatentDynam
         return ICEMPlanner(latent_env, p.horizon, p.optim_steps, p.num_candidates, p.top_k,
                            grad_steps=p.gradient_steps, return_threshold=p.return_threshold,
                            init_std=p.init_std, bound_handling=p.bound_handling, num_particles=p.particles,
-                           seed=planner_seed(cfg))
+                           noise_beta=p.noise_beta, noise_edge_power=p.noise_edge_power, seed=planner_seed(cfg))
     if cfg.planner == "cem":
         return CEMPlanner(latent_env, p.horizon, p.optim_steps, p.num_candidates, p.top_k)
     if cfg.planner == "mppi":
