@@ -32,7 +32,9 @@ optimum sits on a bound, at 48 to 3,072 trajectory evaluations per call (each pl
 so that its own count matches; the count printed is measured on the model). It prints each cell's return
 and gap to the best known return (the best cell, or the reference: the exact receding-horizon controller on the
 three convex point-mass problems, a long ICEMPlanner run on the pendulum), the time per call, and the
-targets: ICEMPlanner's mean return >= the better peer's in every cell, its time per call <= 1.5x mbrl-lib's.
+targets: ICEMPlanner's mean return >= the better peer's in every cell, its time per call <= 1.5x mbrl-lib's. A cell
+behind also shows the paired difference over the seeds (the same start and seed for both planners) with twice its
+standard error, and the line counts the cells behind beyond that: at 20 seeds the closest cells are within it.
 
 Usage::
 
@@ -575,7 +577,7 @@ def run_peers(problems, planners, budgets, seeds, first_seed=0):
                     "return": statistics.mean(rets[name]),
                     "std": statistics.stdev(rets[name]) if seeds > 1 else 0.0,
                     "evals": statistics.mean(evals[name]), "call_ms": 1e3 * statistics.mean(calls[name]),
-                    "population": pops[name]}
+                    "population": pops[name], "returns": rets[name]}
                 r = results[(prob, name, budget)]
                 print(f"{prob:18s} {name:13s} budget {budget:5d} (N={pops[name]:4d}) evals/call {r['evals']:7.1f} "
                       f"return {r['return']:10.4f} ± {r['std']:.4f}  {r['call_ms']:.1f} ms/call", flush=True)
@@ -598,6 +600,15 @@ def run_peers(problems, planners, budgets, seeds, first_seed=0):
         results[(prob, "best")] = max([results[(prob, "reference")]] + [
             r["return"] for (p, *_), r in results.items() if p == prob and isinstance(r, dict)])
     return results
+
+
+def paired_difference(mine, peer):
+    """Mean and standard error of ``mine[s] - peer[s]`` over the seeds both ran (the same start and seed per pair)."""
+    if len(mine) != len(peer) or not mine:
+        raise ValueError(f"paired_difference: expected two equal, non-empty lists of returns, got {len(mine)} and {len(peer)}")
+    diffs = [a - b for a, b in zip(mine, peer, strict=True)]
+    se = statistics.stdev(diffs) / math.sqrt(len(diffs)) if len(diffs) > 1 else math.inf
+    return statistics.mean(diffs), se
 
 
 def report_peers(results, problems, planners, budgets, seeds, first_seed=0):
@@ -634,15 +645,20 @@ def report_peers(results, problems, planners, budgets, seeds, first_seed=0):
         return
     for mine in ours:
         settings = ", ".join(f"{k}={v!r}" for k, v in ICEM_VARIANTS[mine].items()) or "its defaults"
-        fails = []
+        fails, beyond = [], 0
         for prob in problems:
             for b in budgets:
                 r = results[(prob, mine, b)]["return"]
-                top = max(results[(prob, n, b)]["return"] for n in peers)
+                peer = max(peers, key=lambda n: results[(prob, n, b)]["return"])
+                top = results[(prob, peer, b)]["return"]
                 if r < top - 1e-9 * abs(top):  # equal returns (both on the optimum) count as a tie
-                    fails.append(f"{prob} at {b}: {r:.4f} < {top:.4f} (by {100 * (top - r) / abs(top):.3f}%)")
+                    diff, se = paired_difference(results[(prob, mine, b)]["returns"], results[(prob, peer, b)]["returns"])
+                    beyond += diff + 2 * se < 0
+                    fails.append(f"{prob} at {b}: {r:.4f} < {top:.4f} (by {100 * (top - r) / abs(top):.3f}%; "
+                                 f"paired difference {diff:+.2e} ± {2 * se:.1e})")
+        noise = f"; {beyond} of them beyond twice the paired standard error over the seeds" if fails else ""
         print(f"target ({mine}: ICEMPlanner with {settings}): mean return >= the better peer's at every budget "
-              f"on every problem: {'met' if not fails else 'NOT met in ' + str(len(fails)) + ' of ' + str(len(problems) * len(budgets)) + ' cells (' + '; '.join(fails) + ')'}")
+              f"on every problem: {'met' if not fails else 'NOT met in ' + str(len(fails)) + ' of ' + str(len(problems) * len(budgets)) + ' cells (' + '; '.join(fails) + ')'}{noise}")
         if "mbrl-icem" in planners:
             ratios = [results[(p, mine, b)]["call_ms"] / results[(p, "mbrl-icem", b)]["call_ms"]
                       for p in problems for b in budgets]

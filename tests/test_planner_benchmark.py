@@ -3,6 +3,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from deformnet_rl.planners import ICEMPlanner
@@ -56,3 +57,13 @@ def test_evaluations_per_call_is_what_each_variant_evaluates_once_warm():
         planner(td.clone())
         planner(td.clone())
         assert planner.last_num_trajectories == bench._evaluations_per_call(name, 100), name
+
+
+def test_paired_difference_is_the_mean_and_standard_error_of_the_per_seed_differences():
+    bench = _benchmark()
+    diff, se = bench.paired_difference([1.0, 2.0, 4.0], [0.0, 1.0, 1.0])
+    assert diff == 5 / 3
+    assert abs(se - (((1 - 5 / 3) ** 2 * 2 + (3 - 5 / 3) ** 2) / 2) ** 0.5 / 3 ** 0.5) < 1e-12
+    assert bench.paired_difference([1.0], [0.5]) == (0.5, float("inf"))  # one seed: no noise estimate
+    with pytest.raises(ValueError, match="equal, non-empty"):
+        bench.paired_difference([1.0, 2.0], [1.0])
