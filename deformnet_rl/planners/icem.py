@@ -107,10 +107,9 @@ def _power_law_spectrum(
     # float64: f**(-beta/2) spans many decades for large beta.
     f = torch.fft.rfftfreq(samples, device=device, dtype=torch.float64)
     scale = f.clamp_min(1.0 / samples) ** (-beta / 2.0)
-    scale_im = scale.clone()
-    scale_im[0] = 0  # the DC coefficient of a real signal is real
-    real_only = [0] + ([scale.numel() - 1] if samples % 2 == 0 else [])  # so is the Nyquist coefficient
-    scale_re = scale.clone()
+    # the DC coefficient of a real signal is real, and so is the Nyquist one when T is even
+    real_only = [0] + ([scale.numel() - 1] if samples % 2 == 0 else [])
+    scale_re, scale_im = scale.clone(), scale.clone()
     if edge_power == "full":
         scale_re[real_only] *= math.sqrt(2.0)
     scale_im[real_only] = 0
@@ -118,6 +117,8 @@ def _power_law_spectrum(
     # normalisation (2 sqrt(sum w^2) / T, the DC term left out), every sampled term is counted, so the variance
     # is exactly 1 (the reference gives 1.15 for beta = 2, T = 64).
     if edge_power == "half":
+        # the same sum written as before "full" existed: rearranged, it differs in the last bit for some (beta, T),
+        # and the default noise stays the same to the bit
         w = scale[1:].clone()
         w[-1] *= (1 + (samples % 2)) / 2.0  # the f = +-0.5 component appears once when T is even
         sigma = float(torch.sqrt(scale[0] ** 2 + 4.0 * (w**2).sum()) / samples)
