@@ -9,6 +9,7 @@ Usage::
 
     .venv/bin/python benchmarks/envs.py                      # cpu preset, all tasks
     .venv/bin/python benchmarks/envs.py --presets cpu paper --tasks Pinch --repeats 2
+    .venv/bin/python benchmarks/envs.py --device cuda             # gs.gpu (never run here: no GPU)
 
 Numbers vary with the machine's load; the script prints the load average next to them.
 """
@@ -41,14 +42,16 @@ def _timed(fn, *args):
     return out, (time.perf_counter() - t0) * 1e3
 
 
-def _bare_steps(scene, n: int) -> None:
+def _bare_steps(scene, n: int, sync=None) -> None:
     for _ in range(n):
         scene.step(update_visualizer=False, refresh_visualizer=False)
+    if sync is not None:  # on gs.gpu kernels may still be queued: wait for them by reading the state back
+        sync()
 
 
-def bench(task: str, preset: str, repeats: int) -> dict[str, float]:
+def bench(task: str, preset: str, repeats: int, device: str = "cpu") -> dict[str, float]:
     t0 = time.perf_counter()
-    env = gym.make(f"DeformNet/{task}-v0", preset=preset).unwrapped
+    env = gym.make(f"DeformNet/{task}-v0", preset=preset, device=device).unwrapped
     build_s = time.perf_counter() - t0
     first = env.task.split("train")[0]
     action = np.asarray(ACTIONS[task], dtype=np.float32)
@@ -66,7 +69,8 @@ def bench(task: str, preset: str, repeats: int) -> dict[str, float]:
         _, ms = _timed(env.step, action)
         rows["step"].append(ms)
         env.reset(options={"goal": first})
-        _, ms = _timed(_bare_steps, env.sim._scene, substeps // env.scene.substeps_per_control)
+        _, ms = _timed(_bare_steps, env.sim._scene, substeps // env.scene.substeps_per_control,
+                       env.sim.particle_positions if device == "cuda" else None)
         rows["bare"].append(ms)
     out = {k: statistics.median(v) for k, v in rows.items()}
     out.update(
@@ -82,8 +86,12 @@ def main() -> None:
     parser.add_argument("--presets", nargs="+", default=["cpu"])
     parser.add_argument("--tasks", nargs="+", default=list(ACTIONS))
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
+                        help="Genesis backend (gs.cpu or gs.gpu); one backend per process, so run the script "
+                             "once per device and compare the two printouts")
     args = parser.parse_args()
-    print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (Genesis gs.cpu)")
+    backend = "gs.gpu" if args.device == "cuda" else "gs.cpu"
+    print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (Genesis {backend})")
     header = (
         f"{'task':9} {'preset':6} {'P':>5} {'views':>9} {'substeps':>8} {'primitive':>10} {'ms/sub':>7} "
         f"{'render':>8} {'metrics':>8} {'step':>8} {'bare':>8} {'prim/bare':>9}"
@@ -91,7 +99,7 @@ def main() -> None:
     print(header)
     for preset in args.presets:
         for task in args.tasks:
-            r = bench(task, preset, args.repeats)
+            r = bench(task, preset, args.repeats, args.device)
             print(
                 f"{task:9} {preset:6} {r['particles']:5d} {r['views']:>3}x{r['res']:<3}px {r['substeps']:8d} "
                 f"{r['primitive']:8.0f}ms {r['primitive'] / max(r['substeps'], 1):7.1f} {r['render']:6.0f}ms "

@@ -29,6 +29,7 @@ Usage::
 
     .venv/bin/python benchmarks/nerf.py            # concat vs factorised, each under both allocators
     .venv/bin/python benchmarks/nerf.py --compile --bf16 --repeats 5 --steps 3
+    .venv/bin/python benchmarks/nerf.py --device cuda --bf16   # on a GPU (never run here)
 
 The machine may be shared: medians over repeats damp the noise, and only ratios measured in the same run
 mean anything.
@@ -90,7 +91,7 @@ class ConcatField(nn.Module):
 
     @staticmethod
     def _encode(p, num_frequencies):
-        freqs = torch.pi * 2.0 ** torch.arange(num_frequencies, dtype=p.dtype)
+        freqs = torch.pi * 2.0 ** torch.arange(num_frequencies, dtype=p.dtype, device=p.device)
         scaled = (p[..., None, :] * freqs[:, None]).flatten(-2)
         return torch.cat([p, torch.sin(scaled), torch.cos(scaled)], dim=-1)
 
@@ -138,21 +139,29 @@ def make_loss(variant: str) -> NeRFLoss:
 
 def step(loss: NeRFLoss, batch: TensorDict, variant: str) -> None:
     loss.zero_grad(set_to_none=True)
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=variant == "bf16"):
+    with torch.autocast(batch.device.type, dtype=torch.bfloat16, enabled=variant == "bf16"):
         out = loss(batch.clone())
     out["loss_rec"].backward()
 
 
-def matmul_gflops(dtype=torch.float32, n: int = 2048, repeats: int = 5) -> float:
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+def matmul_gflops(dtype=torch.float32, n: int = 2048, repeats: int = 5, device: str = "cpu") -> float:
+    a, b = torch.randn(n, n, dtype=dtype, device=device), torch.randn(n, n, dtype=dtype, device=device)
     a @ b
     best = min(_timed(lambda: a @ b) for _ in range(repeats))
     return 2 * n**3 / best / 1e9
 
 
+def _sync() -> None:
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+
+
 def _timed(fn) -> float:
+    """Wall time of ``fn``; on CUDA the queued kernels are waited for on both sides."""
+    _sync()
     t = time.perf_counter()
     fn()
+    _sync()
     return time.perf_counter() - t
 
 
@@ -174,21 +183,24 @@ def _minor_faults() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
-def worker(allocator: str, variant: str, steps: int) -> dict:
+def worker(allocator: str, variant: str, steps: int, device: str = "cpu") -> dict:
     """One fresh process, one allocator, one variant: a warm-up step, then ``steps`` timed steps, each
     beside an sgemm of the same moment; the peak memory of the first two steps (RSS high-water mark above
-    the RSS before them)."""
+    the RSS before them; on CUDA the device's peak allocation)."""
     set_allocator(allocator)
-    batch, loss = make_batch(), make_loss(variant)
+    batch, loss = make_batch().to(device), make_loss(variant).to(device)
     base = _rss_bytes()
     first = _timed(functools.partial(step, loss, batch, variant))  # includes compilation if any
     step(loss, batch, variant)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base
+    if device == "cuda":
+        peak = torch.cuda.max_memory_allocated()
+    else:
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base
     with FlopCounterMode(display=False) as counter:
         step(loss, batch, variant)
     rows = []
     for _ in range(steps):
-        sgemm = matmul_gflops(torch.bfloat16 if variant == "bf16" else torch.float32, repeats=2)
+        sgemm = matmul_gflops(torch.bfloat16 if variant == "bf16" else torch.float32, repeats=2, device=device)
         f0 = _minor_faults()
         dt = _timed(functools.partial(step, loss, batch, variant))
         rows.append(dict(s=dt, faults=_minor_faults() - f0, sgemm_gflops=sgemm))
@@ -202,16 +214,22 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=2, help="timed steps per variant in each process")
     parser.add_argument("--compile", action="store_true", help="also time the torch.compile'd field")
     parser.add_argument("--bf16", action="store_true", help="also time bfloat16 autocast")
-    parser.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
+                        help="where the step runs (cuda: never run here, no GPU); the fraction is then of the "
+                             "device's own sgemm")
+    parser.add_argument("--worker", nargs=4, help=argparse.SUPPRESS)
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args()
     if args.worker:
-        allocator, variant, steps = args.worker
-        print(json.dumps(worker(allocator, variant, int(steps))))
+        allocator, variant, steps, device = args.worker
+        print(json.dumps(worker(allocator, variant, int(steps), device)))
         return
 
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: torch sees no CUDA device (torch.cuda.is_available() is False)")
     variants = ["concat", "factorised"] + (["compiled"] if args.compile else []) + (["bf16"] if args.bf16 else [])
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {NUM_RAYS} rays x {NUM_SAMPLES} samples, "
+    where = torch.cuda.get_device_name() if args.device == "cuda" else f"{torch.get_num_threads()} threads"
+    print(f"torch {torch.__version__}, {args.device} ({where}); {NUM_RAYS} rays x {NUM_SAMPLES} samples, "
           f"{VIEWS} views of {IMAGE}^2, {POINTS} points; {args.repeats} rounds x {args.steps} steps")
     # the two formulations compute the same function
     ref, fac = make_loss("concat"), make_loss("factorised")
@@ -226,7 +244,7 @@ def main() -> None:
     runs = {c: [] for c in cells}
     for r in range(args.repeats):
         for v, a in (cells if r % 2 == 0 else cells[::-1]):
-            proc = subprocess.run([sys.executable, __file__, "--worker", a, v, str(args.steps)],
+            proc = subprocess.run([sys.executable, __file__, "--worker", a, v, str(args.steps), args.device],
                                   capture_output=True, text=True)
             if proc.returncode != 0:
                 raise SystemExit(f"worker {v}/{a} failed:\n{proc.stderr[-2000:]}")
