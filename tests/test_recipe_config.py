@@ -203,6 +203,17 @@ def test_stop_check_is_a_checked_bool_off_by_default_and_needs_the_gate():
         make_policy(cfg, None, None, None)
 
 
+def test_the_long_preset_runs_the_diagnostics_on_their_own_generator_and_the_others_share_it():
+    # cpu_long: measured lower in six of six Genesis pairs (docs/learning.md, "The diagnostics on their own
+    # generator"); the quickstart and SyntheticPoke keep the shared generator their figures were measured with
+    assert _compose(["preset=cpu_long"]).diagnostics.own_rng is True
+    assert _compose(["preset=cpu_long", "task=poke"]).diagnostics.own_rng is True
+    assert _compose([]).diagnostics.own_rng is False
+    assert _compose(["task=synthetic_poke"]).diagnostics.own_rng is False
+    with pytest.raises(ValueError, match="diagnostics.own_rng: expected true or false, got 'yes'"):
+        validate_config(_compose(["preset=cpu_long", "diagnostics.own_rng=yes"]))
+
+
 def test_stop_margin_auto_reads_the_last_rounds_one_step_error_and_is_checked():
     from types import SimpleNamespace
 

@@ -168,7 +168,8 @@ diagnostics:                 # per-round checks of every rung on held-out data (
   own_rng: false             # true: the diagnostics draw from a fork of torch's generator, so the first round trains
                              # the same model whatever their size and whether they run (tested); the MPC rounds
                              # after them still depend on them (the env's state after their episodes, the rungs the
-                             # policy reads). false (every figure measured so far): they advance the training's
+                             # policy reads; preset=cpu_long sets it, docs/learning.md). false (the quickstart's
+                             # and SyntheticPoke's figures): they advance the training's
                              # generator, so 8 held-out trajectories instead of 2 train another model from round 0
                              # on (Poke s0, the same round kept: 1.01x and 0.81x the No-op cost; docs/learning.md)
 

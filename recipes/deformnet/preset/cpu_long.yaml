@@ -39,3 +39,10 @@ planning:
   # "The margin at the model's own error")
 evaluation:
   episodes: 10
+diagnostics:
+  # the diagnostics draw from a fork of torch's generator, so round 0 trains the model a run without them would:
+  # beside the same seeds with the shared generator it ended lower in six of six Genesis pairs (Pinch s0-s2 0.60x,
+  # 0.53x, 0.50x -> 0.55x, 0.50x, 0.49x; Poke s0-s2 1.02x, 0.91x, 0.98x -> 0.89x, 0.86x, 0.92x the No-op cost, test
+  # goals, 10 episodes each; docs/learning.md, "The diagnostics on their own generator"); the quickstart (`cpu`) and
+  # SyntheticPoke keep the shared one (SyntheticPoke s0: 0.45x shared, 0.50x own)
+  own_rng: true
