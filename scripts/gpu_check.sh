@@ -15,7 +15,8 @@
 #                                                  # that the script itself runs (~10 min on 2 cores)
 #   GPU_CHECK_PARTS="nerf round" bash scripts/gpu_check.sh   # only some of the parts (default: nerf envs round)
 #
-# Every part's output goes to OUT_DIR/<part>.log and a summary to OUT_DIR/summary.txt.
+# Every part's output goes to OUT_DIR/<part>.log and a summary to OUT_DIR/summary.txt. On a GPU each part gets
+# 2 min and the round 4 min, so the whole run ends within 12 min (8 where Genesis is missing).
 set -u
 here="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$here"
@@ -44,7 +45,8 @@ note() { echo "$*" | tee -a "$summary"; }
 if [ "$dry" = 1 ]; then
     dev=cpu; nerf_args=(--repeats 1 --steps 1); env_args=(--tasks Poke --repeats 1); budget=600
 else
-    dev=cuda; nerf_args=(--repeats 2 --steps 3 --bf16); env_args=(--repeats 2); budget=240
+    # at most 12 min in all (8 without Genesis), so that it fits one 10-minute call on a lent machine without it
+    dev=cuda; nerf_args=(--repeats 2 --steps 3 --bf16); env_args=(--repeats 2); budget=120
     if ! "$py" -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 1)"; then
         note "no CUDA device visible to torch ($py): nothing to check (GPU_CHECK_DRY_RUN=1 checks the script on a CPU)"
         exit 1
