@@ -186,14 +186,14 @@ def _minor_faults() -> int:
 def worker(allocator: str, variant: str, steps: int, device: str = "cpu") -> dict:
     """One fresh process, one allocator, one variant: a warm-up step, then ``steps`` timed steps, each
     beside an sgemm of the same moment; the peak memory of the first two steps (RSS high-water mark above
-    the RSS before them; on CUDA the device's peak allocation)."""
+    the RSS before them; on CUDA the device's peak allocation above its allocation before them)."""
     set_allocator(allocator)
     batch, loss = make_batch().to(device), make_loss(variant).to(device)
-    base = _rss_bytes()
+    base = torch.cuda.memory_allocated() if device == "cuda" else _rss_bytes()
     first = _timed(functools.partial(step, loss, batch, variant))  # includes compilation if any
     step(loss, batch, variant)
-    if device == "cuda":
-        peak = torch.cuda.max_memory_allocated()
+    if device == "cuda":  # like the RSS one: above what the weights and the batch held before the steps
+        peak = torch.cuda.max_memory_allocated() - base
     else:
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base
     with FlopCounterMode(display=False) as counter:

@@ -87,12 +87,13 @@ fi
 
 # 3. one round of the paper preset, cut to fit the time (the dry run: SyntheticPoke at the cpu preset, a few
 # updates; the paper's sizes take hours on a CPU)
-[ "$dry" = 1 ] && { task=synthetic_poke; preset=cpu; }
+trajectories=8; episodes=2; updates=()
+# (one value per key: hydra rejects an override list that names a key twice)
+[ "$dry" = 1 ] && { task=synthetic_poke; preset=cpu; trajectories=4; episodes=1
+                    updates=(representation.updates=4 dynamics.updates=4); }
 round=(task=$task preset=$preset device=$dev env.sim_device=$dev seed=0 logger.backend=csv
-       collect.random_trajectories=8 collect.rounds=0 evaluation.episodes=2 evaluation.video=false
-       output_dir="$out/round_${task}_${preset}")
-[ "$dry" = 1 ] && round+=(collect.random_trajectories=4 representation.updates=4 dynamics.updates=4
-                          evaluation.episodes=1)
+       collect.random_trajectories=$trajectories collect.rounds=0 evaluation.episodes=$episodes
+       evaluation.video=false "${updates[@]}" output_dir="$out/round_${task}_${preset}")
 want round && PYTHONUNBUFFERED=1 part "round_${task}_${preset}" $((budget * 2)) "$py" -m deformnet_recipes.cli train "${round[@]}"
 stages="$out/round_${task}_${preset}/metrics.json"
 if [ -f "$stages" ]; then
