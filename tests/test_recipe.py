@@ -68,6 +68,16 @@ def test_short_random_trajectories_and_rotation_augmentation_errors(tmp_path):
     assert not (tmp_path / "rot" / "checkpoint.pt").exists()
 
 
+def _assert_one_trajectory_per_row(stored, n: int, steps: int) -> None:
+    """``n`` collected trajectories of ``steps`` frames, one per row: ids count up from 0 and no id is in two
+    rows (slices never join two trajectories). An episode that ends early (SyntheticPoke's success, which a
+    lucky first poke can reach) starts a new id inside its row, and only right after a done frame."""
+    ids = stored["collector", "traj_ids"].reshape(n, steps)
+    done = stored["next", "done"].reshape(n, steps)
+    assert ids[0, 0] == 0 and (ids.flatten().diff() >= 0).all() and (ids[1:, 0] > ids[:-1, -1]).all()
+    assert ((ids[:, 1:] != ids[:, :-1]) <= done[:, :-1]).all()
+
+
 def test_two_collector_workers_store_every_trajectory_once(tmp_path):
     """collect.workers=2: TorchRL's multi-process collector, random and MPC trajectories; an odd count
     leaves no extra trajectory in the buffer, ids never collide, workers draw different trajectories."""
@@ -81,8 +91,7 @@ def test_two_collector_workers_store_every_trajectory_once(tmp_path):
     steps = cfg.env.max_steps
     assert state["progress"]["collected"] == 6 and state["buffer_len"] == 6 * steps
     stored = TensorDict.load_memmap(tmp_path / "buffer" / "storage")[: 6 * steps]
-    ids = stored["collector", "traj_ids"].reshape(6, steps)
-    assert (ids == ids[:, :1]).all() and ids[:, 0].tolist() == list(range(6))
+    _assert_one_trajectory_per_row(stored, 6, steps)
     first = stored["action"].reshape(6, steps, -1)[:, 0]
     assert torch.cdist(first, first).add(torch.eye(6)).min() > 1e-4  # no two trajectories alike
 
@@ -334,8 +343,7 @@ def test_ray_backend_collects_on_a_local_ray_instance(tmp_path):
     steps = cfg.env.max_steps
     assert state["progress"]["collected"] == 5 and state["buffer_len"] == 5 * steps
     stored = TensorDict.load_memmap(tmp_path / "buffer" / "storage")[: 5 * steps]
-    ids = stored["collector", "traj_ids"].reshape(5, steps)
-    assert (ids == ids[:, :1]).all() and ids[:, 0].tolist() == list(range(5))
+    _assert_one_trajectory_per_row(stored, 5, steps)
     first = stored["action"].reshape(5, steps, -1)[:, 0]
     assert torch.cdist(first, first).add(torch.eye(5)).min() > 1e-4  # the workers drew different trajectories
 
