@@ -216,6 +216,14 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
             in (tmp_path / "evaluate_3" / "metrics.md").read_text())
     for episode in auto["episodes"]:  # it stops exactly where the gain is within the model's error
         assert [g <= norm for g in episode["predicted_gain"]] == [False] * episode["steps"] + [True] * episode["stopped"]
+    assert payload["methods"]["DeformNet"]["objective"] == "embedding_distance"  # the default, as named
+    # planning.objective=auto: the head that ranked the held-out states against the train goals better, last round
+    evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episodes=1", "planning.objective=auto",
+                                                          "evaluation.compare_random=false"])
+    chosen = json.loads((tmp_path / "evaluate_4" / "metrics.json").read_text())["methods"]["DeformNet"]["objective"]
+    heads = (rounds[-1]["reward/spearman_within_goal_train"], rounds[-1]["encoder/goal_spearman_within_goal_train"])
+    assert chosen == ("sum" if heads[0] > heads[1] else "embedding_distance")
+    assert f"DeformNet's objective: {chosen} (planning.objective=auto" in (tmp_path / "evaluate_4" / "metrics.md").read_text()
     replay = subprocess.run([sys.executable, "scripts/stop_gate.py", str(tmp_path / "evaluate_2" / "metrics.json"),
                              "--margin", "auto"], capture_output=True, text=True, cwd=ROOT)
     assert replay.returncode == 0, replay.stderr

@@ -237,6 +237,28 @@ def test_stop_margin_auto_reads_the_last_rounds_one_step_error_and_is_checked():
     assert resolve_stop_margin(_compose(["planning.stop_margin=null"]), model) is None
 
 
+def test_objective_auto_plans_with_the_head_that_ranks_the_train_goals_better_in_the_last_measured_round():
+    from deformnet_recipes.deformnet.deformnet_utils import resolve_objective
+
+    cfg = _compose(["planning.objective=auto"])
+    validate_config(cfg)
+    emb, rew = "encoder/goal_spearman_within_goal_train", "reward/spearman_within_goal_train"
+    # the test goals' rankings never enter the choice
+    rungs = [{emb: 0.1, rew: 0.9}, {"nerf/psnr": 10.0}, {emb: 0.9, rew: 0.6, "reward/spearman_within_goal_test": 1.0}]
+    assert resolve_objective(cfg, rungs) == "embedding_distance"  # the last round that measured both
+    assert resolve_objective(cfg, rungs[:2]) == "sum"
+    assert resolve_objective(cfg, [{emb: 0.5, rew: 0.5}]) == "embedding_distance"  # a tie keeps the distance
+    assert resolve_objective(cfg, [{emb: 0.5, rew: float("nan")}]) == "embedding_distance"
+    with pytest.raises(ValueError, match="objective=auto needs the two heads' rankings.*no diagnostics round"):
+        resolve_objective(cfg, [{"nerf/psnr": 10.0}])
+    with pytest.raises(ValueError, match="objective=auto .*needs diagnostics.enabled=true"):
+        validate_config(_compose(["planning.objective=auto", "diagnostics.enabled=false"]))
+    with pytest.raises(ValueError, match="stop_margin=auto is the one-step error.*objective=auto"):
+        validate_config(_compose(["planning.objective=auto", "planning.stop_margin=auto"]))
+    named = _compose(["planning.objective=terminal"])
+    assert resolve_objective(named, None) == "terminal"  # a named objective is used as it is
+
+
 def test_last_error_norm_is_the_last_measured_rounds_and_none_without_one():
     from deformnet_recipes.deformnet.deformnet_utils import last_error_norm
 

@@ -140,7 +140,9 @@ planning:
                              # unsure of scores lower
   seed: null                 # the planner's generator seed (null: the run's seed); vary it to see the closed loop's spread on one model
   # embedding_distance: -|e^ - e_g| summed over the plan (measured best here, README "Does it learn?") |
-  # sum: summed reward-head predictions | terminal: the reward head's cost of the final state (eq. 1)
+  # sum: summed reward-head predictions | terminal: the reward head's cost of the final state (eq. 1) |
+  # auto: after each round's diagnostics, sum if the reward head ranks the held-out states against the train goals
+  # better than the embedding distance does (within a goal), else embedding_distance (needs diagnostics.enabled)
   objective: embedding_distance
   imagine_mode: sample       # sample: prior samples as in training | mode: most likely prior state
   # the stop gate (DeformNetMPCPolicy): an evaluation episode ends before a step whose action the model predicts

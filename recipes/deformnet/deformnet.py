@@ -390,9 +390,12 @@ def main(cfg: DictConfig) -> dict:
         if policy is not None:
             weights = [clone_state(m) for m in (encoder, world_model)]
             action_spec = env.action_spec.clone()
+            # the objective as this process resolved it (planning.objective=auto reads the diagnostics)
+            objective = getattr(getattr(getattr(policy, "planner", None), "env", None), "objective", None)
             # one factory per worker: each worker's planner draws its own samples
             factory = [functools.partial(make_worker_policy, cfg, action_spec, *weights,
-                                         stop_margin=getattr(policy, "stop_margin", None), worker=i)
+                                         stop_margin=getattr(policy, "stop_margin", None),
+                                         objective=objective, worker=i)
                        for i in range(cfg.collect.workers)]
             primer = policy.make_tensordict_primer() if hasattr(policy, "make_tensordict_primer") else None
         env_fn = functools.partial(make_worker_env, cfg, primer)

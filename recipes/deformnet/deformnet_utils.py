@@ -160,7 +160,7 @@ def validate_config(cfg: DictConfig) -> None:
         "logger.backend": ("wandb", "csv", "none"),
         "logger.mode": ("offline", "online"),
         "evaluation.goal_split": ("train", "test", "all"),
-        "planning.objective": ("sum", "terminal", "embedding_distance"),
+        "planning.objective": ("sum", "terminal", "embedding_distance", "auto"),
         "planning.imagine_mode": ("sample", "mode"),
         "planning.bound_handling": ("clip", "project"),
         "planning.noise_edge_power": ("half", "full"),
@@ -221,6 +221,10 @@ def validate_config(cfg: DictConfig) -> None:
                                      or rep_rounds < 1):
         raise ValueError("representation.rounds: expected null (every round), a positive integer or 'best', "
                          f"got {rep_rounds!r}")
+    if cfg.planning.objective == "auto" and not cfg.diagnostics.enabled:
+        raise ValueError("planning.objective=auto picks the head that ranks the held-out states against the train goals "
+                         "better, which the diagnostics measure after each round; it needs diagnostics.enabled=true "
+                         "(or name the objective: embedding_distance, sum or terminal)")
     margin = cfg.planning.stop_margin
     if margin == "auto":
         if cfg.planning.objective != "embedding_distance":
@@ -585,6 +589,36 @@ def last_error_norm(rungs: list[dict] | None, embedding_dim: int) -> float | Non
     return one_step_error_norm({"rssm_error_k1": measured[-1]["rssm/rssm_error_k1"]}, embedding_dim)
 
 
+# the two heads' rankings that planning.objective=auto compares: the embedding distance to a train goal and the
+# reward head's prediction, each against the true cost over held-out states, within a goal (the planner only ever
+# compares candidates for one goal)
+AUTO_OBJECTIVE_KEYS = {"embedding_distance": "encoder/goal_spearman_within_goal_train",
+                       "sum": "reward/spearman_within_goal_train"}
+
+
+def resolve_objective(cfg: DictConfig, rungs: list[dict] | None = None) -> str:
+    """``planning.objective`` as the latent env plans with it.
+
+    ``auto`` is the head that ranks the diagnostics' held-out random states against the **train** goals better,
+    within a goal, in the last round in ``rungs`` that measured both: the reward head (``sum``) if its Spearman
+    correlation with the true -cost is higher than the embedding distance's, else ``embedding_distance`` (also on a
+    tie or a NaN). The test goals never enter the choice.
+
+    Raises:
+        ValueError: ``auto`` without a diagnostics round that measured both rankings.
+    """
+    objective = cfg.planning.objective
+    if objective != "auto":
+        return objective
+    for rung in reversed(rungs or []):
+        if all(key in rung for key in AUTO_OBJECTIVE_KEYS.values()):
+            emb, rew = (float(rung[AUTO_OBJECTIVE_KEYS[k]]) for k in ("embedding_distance", "sum"))
+            return "sum" if rew > emb else "embedding_distance"
+    raise ValueError("planning.objective=auto needs the two heads' rankings that the diagnostics measure after each round "
+                     f"({', '.join(AUTO_OBJECTIVE_KEYS.values())}); this run or checkpoint has no diagnostics round "
+                     "with them yet: name the objective (embedding_distance, sum or terminal)")
+
+
 def resolve_stop_margin(cfg: DictConfig, world_model, rungs: list[dict] | None = None) -> float | None:
     """``planning.stop_margin`` as the float the gate compares with (``None``: no gate).
 
@@ -626,12 +660,15 @@ def make_policy(cfg: DictConfig, encoder, world_model, env, *, rungs: list[dict]
     """The MPC policy for the configured planner, or ``None`` (random actions) for ``planner=random``.
 
     ``rungs``: the diagnostics rounds of the run (``planning.stop_margin=auto`` reads the last one's one-step
-    error; :func:`resolve_stop_margin`)."""
+    error, :func:`resolve_stop_margin`; ``planning.objective=auto`` its two heads' rankings,
+    :func:`resolve_objective`)."""
     if cfg.planning.stop_check and cfg.planning.stop_margin is None and cfg.planner not in ("random", "sim_oracle"):
         raise ValueError("planning.stop_check=true: the check is part of the stop gate, which planning.stop_margin=null "
                          "turns off; set planning.stop_margin (e.g. 0) or planning.stop_check=false")
     if cfg.planner == "sim_oracle":
         return make_oracle_policy(cfg, env)
+    if cfg.planning.objective == "auto" and cfg.planner != "random":
+        cfg = OmegaConf.merge(cfg, {"planning": {"objective": resolve_objective(cfg, rungs)}})
     planner = make_planner(cfg, world_model, env.action_spec)
     if planner is None:
         return None
@@ -656,15 +693,17 @@ class _ActionSpecOnly:
 
 
 def make_worker_policy(cfg: DictConfig, action_spec, encoder_state: dict, world_model_state: dict, *,
-                       stop_margin: float | None = None, worker: int = 0):
+                       stop_margin: float | None = None, objective: str | None = None, worker: int = 0):
     """``policy_factory`` of a collector worker (``collect.workers > 1``): the MPC policy rebuilt in the
     worker from the current weights (the planners hold ``torch.Generator`` objects, which do not pickle).
     ``stop_margin``: the gate's margin as the main process resolved it (``planning.stop_margin=auto`` reads
-    the diagnostics, which the workers do not have). ``worker``: the worker's index; each worker's planner draws
+    the diagnostics, which the workers do not have); ``objective`` likewise (``planning.objective=auto``). ``worker``: the worker's index; each worker's planner draws
     its own samples (seed ``planner_seed + 7919 * worker``), so two workers that start from the same state with
     the same goal still collect different trajectories."""
     if stop_margin is not None:
         cfg = OmegaConf.merge(cfg, {"planning": {"stop_margin": float(stop_margin)}})
+    if objective is not None:
+        cfg = OmegaConf.merge(cfg, {"planning": {"objective": objective}})
     if worker:
         cfg = OmegaConf.merge(cfg, {"planning": {"seed": planner_seed(cfg) + 7919 * worker}})
     env = _ActionSpecOnly(action_spec)

@@ -134,11 +134,18 @@ def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: P
     """Evaluate the configured planner over ``encoder`` and ``world_model`` (as ``label``) with
     :func:`compare_policies`. ``rungs``: the run's diagnostics rounds (``planning.stop_margin=auto``).
 
+    The method's entry holds ``"objective"``, what the planner planned with (``planning.objective=auto`` resolved).
     A gated policy's entry also holds ``"gate"``: the margin it stopped at (``stop_margin``), ``stop_check``,
     and the model's ``one_step_error_norm`` when the rungs measured it (what ``auto`` resolves to, so
     ``scripts/stop_gate.py --margin auto`` can replay it on an evaluation run with ``stop_margin=-inf``)."""
     policy = make_policy(cfg, encoder, world_model, env, rungs=rungs)
     results, table = compare_policies(cfg, env, {label: policy}, strips_dir=strips_dir, logger=logger)
+    planned = getattr(getattr(getattr(policy, "planner", None), "env", None), "objective", None)
+    if planned is not None:
+        results[label]["objective"] = planned  # what planning.objective=auto resolved to, or the one named
+        if cfg.planning.objective == "auto":
+            table += (f"\n\n{label}'s objective: {planned} (planning.objective=auto: the head that ranks the held-out "
+                      "states against the train goals better)")
     if getattr(policy, "stop_margin", None) is not None:
         gate = results[label]["gate"] = {
             "stop_margin": policy.stop_margin, "stop_check": policy.stop_check,
