@@ -214,6 +214,14 @@ def test_the_long_preset_runs_the_diagnostics_on_their_own_generator_and_the_oth
         validate_config(_compose(["preset=cpu_long", "diagnostics.own_rng=yes"]))
 
 
+def test_the_long_preset_chooses_its_objective_by_the_train_goals_and_the_others_name_theirs():
+    # cpu_long: objective=auto passed a rule fixed beforehand on three models' train goals (docs/learning.md)
+    assert _compose(["preset=cpu_long", "task=transport"]).planning.objective == "auto"
+    assert _compose([]).planning.objective == "embedding_distance"  # the quickstart, as measured
+    assert _compose(["task=synthetic_poke"]).planning.objective == "embedding_distance"
+    assert _compose(["preset=paper"]).planning.objective == "terminal"
+
+
 def test_stop_margin_auto_reads_the_last_rounds_one_step_error_and_is_checked():
     from types import SimpleNamespace
 
@@ -309,3 +317,20 @@ def test_each_collector_worker_plans_with_its_own_seed(monkeypatch):
     for worker in (0, 1, 2):
         utils.make_worker_policy(cfg, env.action_spec, encoder.state_dict(), world_model.state_dict(), worker=worker)
     assert seeds == [3, 3 + 7919, 3 + 2 * 7919]
+
+
+def test_a_collector_worker_plans_with_the_objective_the_main_process_resolved():
+    """planning.objective=auto reads the diagnostics, which a worker does not have: it gets the resolved one."""
+    import deformnet_recipes.deformnet.deformnet_utils as utils
+
+    cfg = _compose(["task=synthetic_poke", "planning.objective=auto"])
+    env = utils.make_env(cfg)
+    encoder, _ = utils.make_representation(cfg, env)
+    world_model = utils.make_world_model(cfg, encoder, env)
+    for objective in ("sum", "embedding_distance"):
+        policy = utils.make_worker_policy(cfg, env.action_spec, encoder.state_dict(), world_model.state_dict(),
+                                          objective=objective)
+        assert utils.planned_objective(policy) == objective
+    with pytest.raises(ValueError, match="objective=auto needs the two heads' rankings"):
+        utils.make_worker_policy(cfg, env.action_spec, encoder.state_dict(), world_model.state_dict())
+    assert utils.planned_objective(None) is None  # random actions: no planner

@@ -45,6 +45,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_worker_policy,
     make_world_model,
     method_label,
+    planned_objective,
     refresh_embeddings,
     representation_target,
     unwrapped_env,
@@ -391,7 +392,7 @@ def main(cfg: DictConfig) -> dict:
             weights = [clone_state(m) for m in (encoder, world_model)]
             action_spec = env.action_spec.clone()
             # the objective as this process resolved it (planning.objective=auto reads the diagnostics)
-            objective = getattr(getattr(getattr(policy, "planner", None), "env", None), "objective", None)
+            objective = planned_objective(policy)
             # one factory per worker: each worker's planner draws its own samples
             factory = [functools.partial(make_worker_policy, cfg, action_spec, *weights,
                                          stop_margin=getattr(policy, "stop_margin", None),

@@ -619,6 +619,12 @@ def resolve_objective(cfg: DictConfig, rungs: list[dict] | None = None) -> str:
                      "with them yet: name the objective (embedding_distance, sum or terminal)")
 
 
+def planned_objective(policy) -> str | None:
+    """The objective ``policy``'s planner scores candidates with (``planning.objective=auto`` resolved); ``None``
+    for a policy without a latent planner (random actions, the sim oracle)."""
+    return getattr(getattr(getattr(policy, "planner", None), "env", None), "objective", None)
+
+
 def resolve_stop_margin(cfg: DictConfig, world_model, rungs: list[dict] | None = None) -> float | None:
     """``planning.stop_margin`` as the float the gate compares with (``None``: no gate).
 

@@ -14,6 +14,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_oracle_policy,
     make_policy,
     method_label,
+    planned_objective,
 )
 from deformnet_rl.scoring import cost_of, cost_reduction, results_table, step_ratios, step_table, summarise
 
@@ -140,7 +141,7 @@ def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: P
     ``scripts/stop_gate.py --margin auto`` can replay it on an evaluation run with ``stop_margin=-inf``)."""
     policy = make_policy(cfg, encoder, world_model, env, rungs=rungs)
     results, table = compare_policies(cfg, env, {label: policy}, strips_dir=strips_dir, logger=logger)
-    planned = getattr(getattr(getattr(policy, "planner", None), "env", None), "objective", None)
+    planned = planned_objective(policy)
     if planned is not None:
         results[label]["objective"] = planned  # what planning.objective=auto resolved to, or the one named
         if cfg.planning.objective == "auto":
