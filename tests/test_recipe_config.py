@@ -214,9 +214,10 @@ def test_the_long_preset_runs_the_diagnostics_on_their_own_generator_and_the_oth
         validate_config(_compose(["preset=cpu_long", "diagnostics.own_rng=yes"]))
 
 
-def test_the_long_preset_chooses_its_objective_by_the_train_goals_and_the_others_name_theirs():
-    # cpu_long: objective=auto passed a rule fixed beforehand on three models' train goals (docs/learning.md)
-    assert _compose(["preset=cpu_long", "task=transport"]).planning.objective == "auto"
+def test_the_presets_name_the_objectives_they_were_measured_with():
+    # objective=auto passed a rule on three models' train goals, then a whole run with it did worse (docs/learning.md,
+    # "Choosing the head by the train goals"): an option, and cpu_long keeps the embedding distance
+    assert _compose(["preset=cpu_long", "task=transport"]).planning.objective == "embedding_distance"
     assert _compose([]).planning.objective == "embedding_distance"  # the quickstart, as measured
     assert _compose(["task=synthetic_poke"]).planning.objective == "embedding_distance"
     assert _compose(["preset=paper"]).planning.objective == "terminal"

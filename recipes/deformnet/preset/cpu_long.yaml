@@ -28,12 +28,12 @@ dynamics:
   # first posterior"); SyntheticPoke sets it too; the quickstart (`cpu`) keeps eq. (4) as written, not re-measured
   decode_initial: true
 planning:
-  # plan with the head that ranks the held-out states against the train goals better (the reward head on Push,
-  # Transport and Poke s2's later rounds, the embedding distance on Pinch): passed a rule fixed beforehand on three
-  # saved models' train goals (Push 1.06x -> 1.00x, Transport 1.13x -> 0.61x, Poke 0.91x -> 0.83x the No-op cost); on
-  # their test goals Transport 0.99x -> 0.93x and Poke 1.01x -> 0.91x, and Push 1.33x -> 1.89x (docs/learning.md,
-  # "Choosing the head by the train goals")
-  objective: auto
+  # objective stays embedding_distance (the default): objective=auto (the head that ranks the held-out states against
+  # the train goals better) passed a rule fixed beforehand on three saved models' train goals (Push 1.06x -> 1.00x,
+  # Transport 1.13x -> 0.61x, Poke 0.91x -> 0.83x the No-op cost), then the whole recipe with it on Transport s0 ended
+  # higher on the train goals of its diagnostics (0.87x -> 1.09x) and on the test goals (0.99x -> 1.12x), and Push's
+  # model planned worse with the reward head on the test goals (1.33x -> 1.89x): an option, not this preset's default
+  # (docs/learning.md, "Choosing the head by the train goals")
   # the gate acts only when the reward head agrees with the embedding distance: decided on the train goals, where it
   # never raised the cost (11 (task, objective) pairs, seed 0) and lowered it on Pile, Transport and Push (docs/learning.md,
   # "Asking the other head too"); on the test goals it pulls Pile and Push toward No-op and stops Transport's
