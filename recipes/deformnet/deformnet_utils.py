@@ -612,8 +612,8 @@ def resolve_objective(cfg: DictConfig, rungs: list[dict] | None = None) -> str:
         return objective
     for rung in reversed(rungs or []):
         if all(key in rung for key in AUTO_OBJECTIVE_KEYS.values()):
-            emb, rew = (float(rung[AUTO_OBJECTIVE_KEYS[k]]) for k in ("embedding_distance", "sum"))
-            return "sum" if rew > emb else "embedding_distance"
+            better = float(rung[AUTO_OBJECTIVE_KEYS["sum"]]) > float(rung[AUTO_OBJECTIVE_KEYS["embedding_distance"]])
+            return "sum" if better else "embedding_distance"
     raise ValueError("planning.objective=auto needs the two heads' rankings that the diagnostics measure after each round "
                      f"({', '.join(AUTO_OBJECTIVE_KEYS.values())}); this run or checkpoint has no diagnostics round "
                      "with them yet: name the objective (embedding_distance, sum or terminal)")
@@ -703,9 +703,10 @@ def make_worker_policy(cfg: DictConfig, action_spec, encoder_state: dict, world_
     """``policy_factory`` of a collector worker (``collect.workers > 1``): the MPC policy rebuilt in the
     worker from the current weights (the planners hold ``torch.Generator`` objects, which do not pickle).
     ``stop_margin``: the gate's margin as the main process resolved it (``planning.stop_margin=auto`` reads
-    the diagnostics, which the workers do not have); ``objective`` likewise (``planning.objective=auto``). ``worker``: the worker's index; each worker's planner draws
-    its own samples (seed ``planner_seed + 7919 * worker``), so two workers that start from the same state with
-    the same goal still collect different trajectories."""
+    the diagnostics, which the workers do not have); ``objective`` likewise (``planning.objective=auto``).
+    ``worker``: the worker's index; each worker's planner draws its own samples (seed ``planner_seed + 7919 *
+    worker``), so two workers that start from the same state with the same goal still collect different
+    trajectories."""
     if stop_margin is not None:
         cfg = OmegaConf.merge(cfg, {"planning": {"stop_margin": float(stop_margin)}})
     if objective is not None:
