@@ -74,7 +74,9 @@ def report(task: str, preset: str, out: dict) -> bool:
         last = out["diagnostics"][-1]
         keys = ["nerf/object_psnr", "nerf/object_psnr_background", "nerf/mask_iou", "encoder/embedding_cd_spearman",
                 "rssm/rssm_over_copy", "reward/spearman_train", "reward/spearman_test", "planner/cost_train",
-                "planner/noop_cost_train", "planner/cost_test", "planner/noop_cost_test"]
+                "planner/noop_cost_train", "planner/cost_test", "planner/noop_cost_test",
+                "imagined/distance_gain_spearman_train", "imagined/reward_gain_spearman_train",
+                "imagined/distance_gain_spearman_test", "imagined/reward_gain_spearman_test"]
         print("last round's rungs: " + ", ".join(f"{k} {last[k]:.3g}" for k in keys if k in last))
     target = TARGETS.get((task, preset))
     if target is None:

@@ -10,7 +10,11 @@ training loop can log them, store them in a results file and plot them:
 * :func:`dynamics_diagnostics`: k-step open-loop embedding error of the RSSM, against copying the last
   embedding (a model that predicts no change);
 * :func:`reward_diagnostics`: Spearman rank correlation between the predicted reward and the true negative
-  cost over (state, goal) pairs (0 for a reward head that ignores the state or the goal).
+  cost over (state, goal) pairs (0 for a reward head that ignores the state or the goal);
+* :func:`imagined_diagnostics`: the planner's question, on imagined states: does each head (the distance to the
+  goal's embedding, the reward head), read on the model's k-step open-loop prediction under the recorded
+  actions, rank the true change of cost those actions made (0 for a model that cannot tell a helpful action from a
+  harmful one)?
 
 The object mask of a pixel is "its depth return lies inside the workspace box"
 (:func:`deformnet_rl.objectives.nerf_loss.object_mask`).
@@ -39,6 +43,7 @@ __all__ = [
     "dynamics_diagnostics",
     "one_step_error_norm",
     "reward_diagnostics",
+    "imagined_diagnostics",
     "pairwise_chamfer",
     "pairwise_soft_iou",
 ]
@@ -348,6 +353,121 @@ def reward_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.Ten
     within = [_spearman(predicted[..., g].ravel(), -costs[..., g].ravel()) for g in range(G)]
     return {"reward_spearman": _spearman(predicted.ravel(), -costs.ravel()),
             "reward_spearman_within_goal": float(np.mean(within)), "pairs": int(costs.size)}
+
+def _window(x: torch.Tensor, offset: int, length: int) -> torch.Tensor:
+    """``x[:, offset:offset + length]`` of a ``(B, T, ...)`` tensor, flattened to ``(B * length, ...)``."""
+    return x[:, offset:offset + length].reshape(x.shape[0] * length, *x.shape[2:])
+
+
+@torch.no_grad()
+def imagined_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.Tensor, goal_embeddings: torch.Tensor,
+                         true_costs, horizon: int) -> dict[str, float]:
+    """Do the planner's two objectives rank what the recorded actions did, read on **imagined** states?
+
+    A planner scores candidate action sequences from the latent it stands in by the model's open-loop
+    prediction, so the rungs on observed states (:func:`goal_distance_diagnostics`, :func:`reward_diagnostics`)
+    say what a perfect dynamics model would give, not what the planner gets. Here, from the posterior latent
+    filtered up to each held-out state ``t`` (as at acting time), the model is rolled ``k = 1 .. horizon``
+    steps open loop under the recorded actions ``a_t .. a_{t+k-1}``; each head scores the imagined state
+    ``t + k`` against every goal, and its **predicted gain** (imagined score minus the start's) is ranked
+    against the **true gain** ``cost_t - cost_{t+k}``, within a goal. Gains, not levels: candidates compared
+    by a planner share their start, so only what the actions change matters, and a level ranking over
+    states with different starts would be carried by the starts alone. The same gains read on the
+    observed state ``t + k`` (its embedding, its filtered posterior) are the ``_observed`` reference: what
+    the head gives with a perfect dynamics model, so a drop from it to the imagined figure is the dynamics
+    model's, a low ``_observed`` figure the head's.
+
+    Heads: ``distance`` is ``-|e^_{t+k} - e_g|`` against ``-|e_t - e_g|`` (``objective="embedding_distance"``);
+    ``reward`` is ``r^(h_{t+k}, z_{t+k}, e_g)`` against the reward head on the start's posterior (the
+    reward-head objectives). For a :class:`~deformnet_rl.latent_dynamics.LatentDynamicsEnsemble` the latent is
+    the embedding itself. The RSSM's prior is sampled as a planner samples it (one draw per start).
+
+    Args:
+        embeddings: ``(B, T + 1, E)`` observed embeddings ``e_0 .. e_T``; actions: ``(B, T, A)``.
+        goal_embeddings: ``(G, E_g)``.
+        true_costs: ``(B, T + 1, G)`` the task's cost of every state ``0 .. T`` against each goal.
+        horizon: the planning horizon (``k`` runs to ``min(horizon, T)``).
+
+    Returns:
+        ``{head}_gain_spearman_k{k}`` and ``{head}_gain_spearman_k{k}_observed`` for ``head`` in ``distance``,
+        ``reward`` (each the mean over goals of the within-goal Spearman correlation; baseline 0), their means
+        over ``k``: ``{head}_gain_spearman`` and ``{head}_gain_spearman_observed``, and ``pairs`` (the
+        (start, k, goal) triples behind them).
+    """
+    B, T1, _ = embeddings.shape
+    T, G = T1 - 1, goal_embeddings.shape[0]
+    costs = np.asarray(true_costs, dtype=np.float64)
+    if T < 1 or actions.shape[:2] != (B, T):
+        raise ValueError(f"imagined_diagnostics: expected embeddings (B, T+1, E) and actions (B, T, A), got "
+                         f"{tuple(embeddings.shape)} and {tuple(actions.shape)}")
+    if costs.shape != (B, T1, G):
+        raise ValueError(f"imagined_diagnostics: true_costs: expected shape {(B, T1, G)} (the start state "
+                         f"included), got {costs.shape}")
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"imagined_diagnostics: horizon: expected a positive int, got {horizon!r}")
+    _need(B * T, "imagined_diagnostics", 3)
+    actions = actions.to(embeddings.dtype)
+    was = world_model.training
+    world_model.eval()
+    ensemble = isinstance(world_model, LatentDynamicsEnsemble)
+    if ensemble:
+        latents = (embeddings,)  # the ensemble's state is the embedding
+
+        def roll(latent, acts):
+            return (world_model.open_loop(latent[0], acts)[:, -1],)
+
+        def predict(latent):
+            return latent[0]
+
+        def reward(latent, goal):
+            return world_model.reward(latent[0], goal.expand(*latent[0].shape[:-1], -1))[..., 0]
+    else:
+        data = TensorDict({"embedding": embeddings[:, :-1], "action": actions,
+                           "next": {"embedding": embeddings[:, 1:]}}, [B, T])
+        post = world_model.observe(data)
+        latents = tuple(torch.cat([post[key][:, :1], post["next", key]], dim=1) for key in ("state", "belief"))
+
+        def roll(latent, acts):
+            state, belief = latent
+            for i in range(acts.shape[-2]):
+                state, belief = world_model.transition(state, belief, acts[:, i])
+            return state, belief
+
+        def predict(latent):
+            return world_model.embedding_predictor(latent[1], latent[0])
+
+        def reward(latent, goal):
+            return world_model.reward_predictor(latent[1], latent[0], goal.expand(*latent[0].shape[:-1], -1))[..., 0]
+
+    out, means, pairs = {}, {}, 0
+    for k in range(1, min(horizon, T) + 1):
+        starts = T - k + 1  # t = 0 .. T - k
+        start = tuple(_window(x, 0, starts) for x in latents)
+        seen = tuple(_window(x, k, starts) for x in latents)
+        acts = torch.stack([actions[:, t:t + k] for t in range(starts)], dim=1).reshape(B * starts, k, -1)
+        imagined = roll(start, acts)
+        e_start, e_seen, e_imagined = _window(embeddings, 0, starts), _window(embeddings, k, starts), predict(imagined)
+        true_gain = (costs[:, :starts] - costs[:, k:k + starts]).reshape(B * starts, G)
+        rows = {"distance": [], "distance_observed": [], "reward": [], "reward_observed": []}
+        for g in range(G):
+            goal = goal_embeddings[g]
+            d0 = (e_start - goal).norm(dim=-1)
+            rows["distance"].append(_spearman((d0 - (e_imagined - goal).norm(dim=-1)).numpy(), true_gain[:, g]))
+            rows["distance_observed"].append(_spearman((d0 - (e_seen - goal).norm(dim=-1)).numpy(), true_gain[:, g]))
+            r0 = reward(start, goal)
+            rows["reward"].append(_spearman((reward(imagined, goal) - r0).numpy(), true_gain[:, g]))
+            rows["reward_observed"].append(_spearman((reward(seen, goal) - r0).numpy(), true_gain[:, g]))
+        for name, values in rows.items():
+            head, _, observed = name.partition("_")
+            key = f"{head}_gain_spearman_k{k}" + ("_observed" if observed else "")
+            out[key] = float(np.mean(values))
+            means.setdefault(f"{head}_gain_spearman" + ("_observed" if observed else ""), []).append(out[key])
+        pairs += B * starts * G
+    world_model.train(was)
+    out.update({key: float(np.mean(values)) for key, values in means.items()})
+    out["pairs"] = pairs
+    return out
+
 
 def pairwise_soft_iou(particles_a, particles_b, bounds, resolution: int = 64) -> np.ndarray:
     """``(A, B)`` soft IoUs (:func:`deformnet_rl.metrics.soft_iou`) between every pair of two stacks.

@@ -13,12 +13,14 @@ from deformnet_rl.diagnostics import (
     encoder_diagnostics,
     encoder_rank_difference,
     goal_distance_diagnostics,
+    imagined_diagnostics,
     nerf_diagnostics,
     one_step_error_norm,
     pairwise_chamfer,
     pairwise_soft_iou,
     reward_diagnostics,
 )
+from deformnet_rl.latent_dynamics import LatentDynamicsEnsemble
 from deformnet_rl.metrics import chamfer_distance, soft_iou
 from deformnet_rl.modules import ConditionalNeRF, NeRFRenderer, PointNetEncoder
 from deformnet_rl.modules.rendering import ray_box_intersection, sample_stratified
@@ -364,6 +366,50 @@ def test_diagnostics_measure_each_rung_against_its_baseline():
         one_step_error_norm(dyn, 0)
     with pytest.raises(ValueError, match="true_costs"):
         reward_diagnostics(wm, torch.randn(3, 4, 6), torch.rand(3, 3, 2), torch.randn(2, 6), np.zeros((3, 3, 3)))
+
+
+class _KnownDynamics(LatentDynamicsEnsemble):
+    """A latent model whose dynamics is ``e' = e + sign * a`` (exact for sign 1) and whose reward is ``-|e - e_g|``."""
+
+    def __init__(self, sign: float):
+        super().__init__(3, 3, members=1, hidden_dim=4, depth=1, reward_hidden_dim=4)
+        self.sign = sign
+
+    def forward(self, embedding, action):
+        return embedding + self.sign * action
+
+    def reward(self, embedding, goal_embedding):
+        return -(embedding - goal_embedding).norm(dim=-1, keepdim=True)
+
+
+def test_imagined_diagnostics_separate_a_wrong_dynamics_model_from_a_wrong_head():
+    gen = torch.Generator().manual_seed(0)
+    B, T = 6, 4
+    actions = 0.3 * torch.randn(B, T, 3, generator=gen)
+    states = torch.cat([torch.zeros(B, 1, 3), actions.cumsum(1)], 1) + 0.1 * torch.rand(B, 1, 3, generator=gen)
+    goals = torch.rand(3, 3, generator=gen)
+    cost = torch.cdist(states.reshape(-1, 3), goals).reshape(B, T + 1, 3).numpy()  # the true cost: the distance
+    exact = imagined_diagnostics(_KnownDynamics(1.0), states, actions, goals, cost, horizon=2)
+    for key in ("distance_gain_spearman", "reward_gain_spearman", "distance_gain_spearman_observed",
+                "reward_gain_spearman_k2", "distance_gain_spearman_k1_observed"):
+        assert exact[key] == pytest.approx(1.0), key
+    assert exact["pairs"] == (B * T + B * (T - 1)) * 3
+    # a model that moves the wrong way: the same heads on observed states still rank, the imagined gains invert
+    wrong = imagined_diagnostics(_KnownDynamics(-1.0), states, actions, goals, cost, horizon=2)
+    assert wrong["distance_gain_spearman_observed"] == pytest.approx(1.0)
+    assert wrong["distance_gain_spearman"] < -0.3 and wrong["reward_gain_spearman"] < -0.3
+    # the horizon stops at the trajectory's length; an RSSM gives the same keys
+    assert "distance_gain_spearman_k4" in imagined_diagnostics(_KnownDynamics(1.0), states, actions, goals, cost, 9)
+    rssm = imagined_diagnostics(_wm(), torch.randn(3, 4, 6), torch.rand(3, 3, 2), torch.randn(2, 6),
+                                np.random.rand(3, 4, 2), horizon=2)
+    assert set(rssm) == set(exact)
+    assert all(-1 <= v <= 1 for k, v in rssm.items() if k != "pairs")
+    with pytest.raises(ValueError, match=r"true_costs: expected shape \(6, 5, 3\) \(the start state included\)"):
+        imagined_diagnostics(_KnownDynamics(1.0), states, actions, goals, cost[:, 1:], horizon=2)
+    with pytest.raises(ValueError, match="horizon: expected a positive int, got 0"):
+        imagined_diagnostics(_KnownDynamics(1.0), states, actions, goals, cost, horizon=0)
+    with pytest.raises(ValueError, match="expected embeddings"):
+        imagined_diagnostics(_KnownDynamics(1.0), states, actions[:, :2], goals, cost, horizon=2)
 
 
 def test_sim_oracle_on_synthetic_poke_finds_the_one_poke_goal():

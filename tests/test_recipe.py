@@ -174,7 +174,8 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     for key in ("nerf/object_psnr", "nerf/object_psnr_background", "nerf/mask_iou", "encoder/embedding_cd_spearman",
                 "rssm/rssm_error_k1", "rssm/copy_error_k1", "reward/spearman_train", "reward/spearman_test",
                 "encoder/goal_spearman_within_goal_train", "encoder/goal_spearman_test",
-                "planner/cost_train", "planner/noop_cost_test"):
+                "planner/cost_train", "planner/noop_cost_test", "imagined/distance_gain_spearman_train",
+                "imagined/reward_gain_spearman_test", "imagined/distance_gain_spearman_k1_observed_train"):
         assert all(key in r and r[key] == r[key] for r in rounds), key
     assert (tmp_path / "diagnostics.png").stat().st_size > 10_000
     assert all(v > 0 for v in payload["stages"]["peak_rss_mb"].values())

@@ -65,6 +65,7 @@ from deformnet_recipes.deformnet.rungs import (
     heldout_states,
     measure_rungs,
     save_rungs_figure,
+    start_costs,
     true_costs,
 )
 from deformnet_rl.allocator import retain_freed_memory
@@ -414,7 +415,7 @@ def main(cfg: DictConfig) -> dict:
     mark("collect_random", t0)
 
     # -- held-out data for the diagnostics: random trajectories never stored, and the goals of both splits
-    heldout = goals = goal_costs = test_env = None
+    heldout = goals = goal_costs = goal_start_costs = test_env = None
     if cfg.diagnostics.enabled and main_rank:
         t0 = time.perf_counter()
         heldout_path = out / "heldout.pt"
@@ -426,6 +427,7 @@ def main(cfg: DictConfig) -> dict:
                 torch.save(heldout, heldout_path)
             goals = {split: goal_set(env, split) for split in ("train", "test")}
             goal_costs = {split: true_costs(env, heldout, goals[split]) for split in goals}
+            goal_start_costs = {split: start_costs(env, heldout, goals[split]) for split in goals}
         mark("diagnostics", t0)
 
     def closed_loop(split: str, rung: dict):
@@ -455,7 +457,8 @@ def main(cfg: DictConfig) -> dict:
         if cfg.diagnostics.enabled and len(rungs_history) <= round_:
             t0 = time.perf_counter()
             rung = measure_rungs(cfg, encoder, renderer, world_model, heldout, goals, goal_costs,
-                                 closed_loop if cfg.diagnostics.planner_episodes > 0 else None)
+                                 closed_loop if cfg.diagnostics.planner_episodes > 0 else None,
+                                 first_costs=goal_start_costs)
             if keep_best:  # which round's encoder and NeRF this round's model uses
                 frozen_at = progress["rep_frozen_at"]
                 rung["representation/round"] = float(round_ if frozen_at is None else frozen_at)

@@ -4,8 +4,8 @@ Held-out data are random trajectories collected once with their own seeds and ne
 buffer, plus the task's train and test goals. :func:`measure_rungs` runs every check of
 :mod:`deformnet_rl.diagnostics` and the closed-loop planner on train and test goals, so that a reader can
 tell which rung is broken: a NeRF no better than the background, an encoder whose distances do not rank
-shapes, an RSSM worse than copying, a reward head that does not rank states on test goals, or a planner
-no better than doing nothing.
+shapes, an RSSM worse than copying, a reward head that does not rank states on test goals, heads that rank
+observed states but not what the model imagines the actions do, or a planner no better than doing nothing.
 """
 from __future__ import annotations
 
@@ -21,11 +21,13 @@ from deformnet_rl.diagnostics import (
     dynamics_diagnostics,
     encoder_diagnostics,
     goal_distance_diagnostics,
+    imagined_diagnostics,
     nerf_diagnostics,
     reward_diagnostics,
 )
 
-__all__ = ["collect_heldout", "goal_set", "heldout_states", "measure_rungs", "save_rungs_figure"]
+__all__ = ["collect_heldout", "goal_set", "heldout_states", "measure_rungs", "save_rungs_figure", "start_costs",
+           "true_costs"]
 
 _HELDOUT_KEYS = ("point_cloud", "rgb", "depth", "intrinsics", "extrinsics", "particles")
 
@@ -75,6 +77,13 @@ def true_costs(env, heldout: TensorDict, goals: dict) -> np.ndarray:
     return out
 
 
+def start_costs(env, heldout: TensorDict, goals: dict) -> np.ndarray:
+    """``(B, G)`` the task's cost of every held-out trajectory's first state against every goal."""
+    raw = unwrapped_env(env)
+    return np.array([[raw.goal_cost(p.numpy(), name) for name in goals["names"]] for p in heldout["particles"][:, 0]],
+                    dtype=np.float64).reshape(heldout.batch_size[0], len(goals["names"]))
+
+
 def heldout_states(heldout: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
     """Every state of the held-out trajectories, in order: clouds ``(B (T+1), N, 6)``, particles ``(B (T+1), P, 3)``."""
     B, T = heldout.batch_size
@@ -85,11 +94,14 @@ def heldout_states(heldout: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
 
 @torch.no_grad()
 def measure_rungs(cfg, encoder, renderer, world_model, heldout: TensorDict, goals: dict, costs: dict,
-                  closed_loop=None) -> dict[str, float]:
+                  closed_loop=None, first_costs: dict | None = None) -> dict[str, float]:
     """Every rung's figure on held-out data (see the module docstring); flat ``{"rung/name": value}``.
 
     Args:
         goals: ``{"train": goal_set(...), "test": goal_set(...)}``; costs: the same keys, :func:`true_costs`.
+        first_costs: the same keys, :func:`start_costs`; given, the ``imagined/`` rung
+            (:func:`~deformnet_rl.diagnostics.imagined_diagnostics`: do the heads rank what actions did, read on
+            the model's open-loop prediction, over ``planning.horizon`` steps) is measured too.
         closed_loop: optional callable ``(split, rung) -> (mean final cost, mean No-op cost)`` of the MPC
             policy; ``rung`` holds this round's figures measured before it (``planning.stop_margin=auto``
             reads its one-step error).
@@ -119,6 +131,15 @@ def measure_rungs(cfg, encoder, renderer, world_model, heldout: TensorDict, goal
         rew = reward_diagnostics(world_model, embeddings, heldout["action"], goal_embeddings, costs[split])
         out[f"reward/spearman_{split}"] = rew["reward_spearman"]
         out[f"reward/spearman_within_goal_{split}"] = rew["reward_spearman_within_goal"]
+        if first_costs is not None:
+            every = np.concatenate([first_costs[split][:, None], costs[split]], axis=1)  # (B, T + 1, G)
+            # its prior draws come from a fork, so adding this rung leaves every later draw (the closed loop's, the
+            # MPC rounds') as it was
+            device = embeddings.device
+            with torch.random.fork_rng(devices=[device.index or 0] if device.type == "cuda" else []):
+                imagined = imagined_diagnostics(world_model, embeddings, heldout["action"], goal_embeddings, every,
+                                                int(cfg.planning.horizon))
+            out.update({f"imagined/{k}_{split}": v for k, v in imagined.items() if k != "pairs"})
     if closed_loop is not None:
         for split in goals:
             cost, noop = closed_loop(split, out)
@@ -146,7 +167,8 @@ def save_rungs_figure(history: list[dict], path: Path, *, logger=None, step: int
 
     rounds = list(range(len(history)))
     get = lambda key: [h.get(key, np.nan) for h in history]  # noqa: E731
-    fig, axes = plt.subplots(1, 5, figsize=(17, 3.2))
+    imagined = any(k.startswith("imagined/") for h in history for k in h)
+    fig, axes = plt.subplots(1, 6 if imagined else 5, figsize=(20.5 if imagined else 17, 3.2))
     ax = axes[0]
     ax.plot(rounds, get("nerf/object_psnr"), "o-", label="NeRF, object pixels")
     ax.plot(rounds, get("nerf/object_psnr_background"), "k--", label="background only")
@@ -186,6 +208,20 @@ def save_rungs_figure(history: list[dict], path: Path, *, logger=None, step: int
         ax.plot(rounds, get(f"planner/noop_cost_{split}"), f"{marker}--", color="gray", label=f"No-op, {split}")
     ax.set_title("5 closed loop: final cost", fontsize=9)
     ax.legend(fontsize=7)
+    if imagined:
+        # the planner's question on the model's own open-loop states: solid the imagined gains, the same heads on
+        # the observed states (a perfect dynamics model) in gray
+        _rank_panel(axes[5], rounds, {"distance, train": get("imagined/distance_gain_spearman_train"),
+                                      "reward head, train": get("imagined/reward_gain_spearman_train"),
+                                      "distance, test": get("imagined/distance_gain_spearman_test"),
+                                      "reward head, test": get("imagined/reward_gain_spearman_test")},
+                    "uninformed", "6 imagined: Spearman(predicted gain, true gain)")
+        for key, style in (("distance", "o-"), ("reward", "s-")):
+            values = get(f"imagined/{key}_gain_spearman_observed_train")
+            if not np.all(np.isnan(values)):
+                axes[5].plot(rounds, values, style, color="0.7", zorder=0,
+                             label=f"{'distance' if key == 'distance' else 'reward head'}, observed, train")
+        axes[5].legend(fontsize=6)
     used = get("representation/round")
     labels = [str(r) if np.isnan(u) or int(u) == r else f"{r} ({int(u)})" for r, u in zip(rounds, used, strict=True)]
     for i, ax in enumerate(axes):
