@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from scipy import sparse
 from scipy.spatial import cKDTree
-from scipy.stats import spearmanr
+from scipy.stats import rankdata, spearmanr
 from tensordict import TensorDict
 
 from deformnet_rl import cameras
@@ -361,7 +361,7 @@ def _window(x: torch.Tensor, offset: int, length: int) -> torch.Tensor:
 
 @torch.no_grad()
 def imagined_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.Tensor, goal_embeddings: torch.Tensor,
-                         true_costs, horizon: int) -> dict[str, float]:
+                         true_costs, horizon: int, *, samples: int = 0, seed: int = 0) -> dict[str, float]:
     """Do the planner's two objectives rank what the recorded actions did, read on **imagined** states?
 
     A planner scores candidate action sequences from the latent it stands in by the model's open-loop
@@ -387,12 +387,15 @@ def imagined_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.T
         goal_embeddings: ``(G, E_g)``.
         true_costs: ``(B, T + 1, G)`` the task's cost of every state ``0 .. T`` against each goal.
         horizon: the planning horizon (``k`` runs to ``min(horizon, T)``).
+        samples: bootstrap resamples for 95% intervals over trajectories (0: none; needs ``B >= 4``), drawn with
+            ``seed``; the model is rolled once, only the trajectories are resampled.
 
     Returns:
         ``{head}_gain_spearman_k{k}`` and ``{head}_gain_spearman_k{k}_observed`` for ``head`` in ``distance``,
         ``reward`` (each the mean over goals of the within-goal Spearman correlation; baseline 0), their means
         over ``k``: ``{head}_gain_spearman`` and ``{head}_gain_spearman_observed``, and ``pairs`` (the
-        (start, k, goal) triples behind them).
+        (start, k, goal) triples behind them); with ``samples``, ``..._low`` and ``..._high`` of every mean and of
+        ``distance_minus_reward_gain_spearman`` (the imagined distance's rho minus the reward head's, paired).
     """
     B, T1, _ = embeddings.shape
     T, G = T1 - 1, goal_embeddings.shape[0]
@@ -439,7 +442,8 @@ def imagined_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.T
         def reward(latent, goal):
             return world_model.reward_predictor(latent[1], latent[0], goal.expand(*latent[0].shape[:-1], -1))[..., 0]
 
-    out, means, pairs = {}, {}, 0
+    gains = {name: [] for name in ("distance", "distance_observed", "reward", "reward_observed")}
+    true = []  # per k: (B, starts, G)
     for k in range(1, min(horizon, T) + 1):
         starts = T - k + 1  # t = 0 .. T - k
         start = tuple(_window(x, 0, starts) for x in latents)
@@ -447,25 +451,66 @@ def imagined_diagnostics(world_model, embeddings: torch.Tensor, actions: torch.T
         acts = torch.stack([actions[:, t:t + k] for t in range(starts)], dim=1).reshape(B * starts, k, -1)
         imagined = roll(start, acts)
         e_start, e_seen, e_imagined = _window(embeddings, 0, starts), _window(embeddings, k, starts), predict(imagined)
-        true_gain = (costs[:, :starts] - costs[:, k:k + starts]).reshape(B * starts, G)
-        rows = {"distance": [], "distance_observed": [], "reward": [], "reward_observed": []}
+        true.append(costs[:, :starts] - costs[:, k:k + starts])
+        rows = {name: [] for name in gains}
         for g in range(G):
             goal = goal_embeddings[g]
             d0 = (e_start - goal).norm(dim=-1)
-            rows["distance"].append(_spearman((d0 - (e_imagined - goal).norm(dim=-1)).numpy(), true_gain[:, g]))
-            rows["distance_observed"].append(_spearman((d0 - (e_seen - goal).norm(dim=-1)).numpy(), true_gain[:, g]))
             r0 = reward(start, goal)
-            rows["reward"].append(_spearman((reward(imagined, goal) - r0).numpy(), true_gain[:, g]))
-            rows["reward_observed"].append(_spearman((reward(seen, goal) - r0).numpy(), true_gain[:, g]))
+            rows["distance"].append(d0 - (e_imagined - goal).norm(dim=-1))
+            rows["distance_observed"].append(d0 - (e_seen - goal).norm(dim=-1))
+            rows["reward"].append(reward(imagined, goal) - r0)
+            rows["reward_observed"].append(reward(seen, goal) - r0)
         for name, values in rows.items():
-            head, _, observed = name.partition("_")
-            key = f"{head}_gain_spearman_k{k}" + ("_observed" if observed else "")
-            out[key] = float(np.mean(values))
-            means.setdefault(f"{head}_gain_spearman" + ("_observed" if observed else ""), []).append(out[key])
-        pairs += B * starts * G
+            gains[name].append(torch.stack(values, -1).reshape(B, starts, G).double().numpy())
     world_model.train(was)
-    out.update({key: float(np.mean(values)) for key, values in means.items()})
-    out["pairs"] = pairs
+    out = {}
+    for name, per_k in gains.items():
+        head, _, observed = name.partition("_")
+        suffix = "_observed" if observed else ""
+        rhos = [np.mean([_spearman(pred[..., g].ravel(), gain[..., g].ravel()) for g in range(G)])
+                for pred, gain in zip(per_k, true, strict=True)]
+        out.update({f"{head}_gain_spearman_k{k}{suffix}": float(r) for k, r in enumerate(rhos, 1)})
+        out[f"{head}_gain_spearman{suffix}"] = float(np.mean(rhos))
+    out["pairs"] = int(sum(gain.size for gain in true))
+    if samples:
+        out.update(_imagined_intervals(gains, true, samples, seed))
+    return out
+
+
+def _row_spearman(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Spearman correlation of each row of ``x`` with the same row of ``y`` (``(R, n)``); 0 for a constant row,
+    as :func:`_spearman`."""
+    rx, ry = rankdata(x, axis=1), rankdata(y, axis=1)
+    rx, ry = rx - rx.mean(1, keepdims=True), ry - ry.mean(1, keepdims=True)
+    norm = np.sqrt((rx ** 2).sum(1) * (ry ** 2).sum(1))
+    return np.where(norm > 0, (rx * ry).sum(1) / np.where(norm > 0, norm, 1.0), 0.0)
+
+
+def _imagined_intervals(gains: dict, true: list, samples: int, seed: int) -> dict[str, float]:
+    """95% bootstrap intervals of :func:`imagined_diagnostics`'s mean rhos over trajectories (the starts of one
+    trajectory are drawn together), and of the paired difference ``distance - reward`` of the imagined figures."""
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 100:
+        raise ValueError(f"imagined_diagnostics: samples: expected 0 (no interval) or >= 100 resamples, got {samples!r}")
+    B = true[0].shape[0]
+    _need(B, "imagined_diagnostics (bootstrap over trajectories)", 4)
+    draw = np.random.default_rng(seed).integers(0, B, (samples, B))
+    G = true[0].shape[-1]
+    resampled = {}
+    for name, per_k in gains.items():
+        rho = np.zeros(samples)
+        for pred, gain in zip(per_k, true, strict=True):
+            for g in range(G):
+                rho += _row_spearman(pred[draw][..., g].reshape(samples, -1), gain[draw][..., g].reshape(samples, -1))
+        resampled[name] = rho / (len(true) * G)
+    resampled["difference"] = resampled["distance"] - resampled["reward"]
+    out = {}
+    for name, values in resampled.items():
+        head, _, observed = name.partition("_")
+        key = "distance_minus_reward_gain_spearman" if name == "difference" else \
+            f"{head}_gain_spearman" + ("_observed" if observed else "")
+        low, high = np.percentile(values, [2.5, 97.5])
+        out[f"{key}_low"], out[f"{key}_high"] = float(low), float(high)
     return out
 
 

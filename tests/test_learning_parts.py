@@ -398,11 +398,23 @@ def test_imagined_diagnostics_separate_a_wrong_dynamics_model_from_a_wrong_head(
     wrong = imagined_diagnostics(_KnownDynamics(-1.0), states, actions, goals, cost, horizon=2)
     assert wrong["distance_gain_spearman_observed"] == pytest.approx(1.0)
     assert wrong["distance_gain_spearman"] < -0.3 and wrong["reward_gain_spearman"] < -0.3
+    # bootstrap intervals over trajectories: exact heads stay exact; on noisy gains the interval holds the figure
+    exact = imagined_diagnostics(_KnownDynamics(1.0), states, actions, goals, cost, horizon=2, samples=200)
+    assert exact["distance_gain_spearman_low"] == pytest.approx(1.0) == exact["reward_gain_spearman_high"]
+    assert exact["distance_minus_reward_gain_spearman_low"] == pytest.approx(0.0, abs=1e-9)
+    noisy = cost + np.random.default_rng(0).normal(0, 0.1, cost.shape)
+    mixed = imagined_diagnostics(_KnownDynamics(1.0), states, actions, goals, noisy, horizon=2, samples=500)
+    assert mixed["distance_gain_spearman_low"] < mixed["distance_gain_spearman"] < mixed["distance_gain_spearman_high"]
+    assert mixed["distance_gain_spearman"] < 0.95
+    with pytest.raises(ValueError, match="at least 4"):
+        imagined_diagnostics(_KnownDynamics(1.0), states[:3], actions[:3], goals, cost[:3], horizon=2, samples=200)
+    with pytest.raises(ValueError, match="samples: expected 0"):
+        imagined_diagnostics(_KnownDynamics(1.0), states, actions, goals, cost, horizon=2, samples=10)
     # the horizon stops at the trajectory's length; an RSSM gives the same keys
     assert "distance_gain_spearman_k4" in imagined_diagnostics(_KnownDynamics(1.0), states, actions, goals, cost, 9)
     rssm = imagined_diagnostics(_wm(), torch.randn(3, 4, 6), torch.rand(3, 3, 2), torch.randn(2, 6),
                                 np.random.rand(3, 4, 2), horizon=2)
-    assert set(rssm) == set(exact)
+    assert set(rssm) | {k for k in exact if k.endswith(("_low", "_high"))} == set(exact)
     assert all(-1 <= v <= 1 for k, v in rssm.items() if k != "pairs")
     with pytest.raises(ValueError, match=r"true_costs: expected shape \(6, 5, 3\) \(the start state included\)"):
         imagined_diagnostics(_KnownDynamics(1.0), states, actions, goals, cost[:, 1:], horizon=2)

@@ -551,6 +551,30 @@ def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dyn
         bad = subprocess.run([sys.executable, str(collector), target, *args], capture_output=True, text=True,
                              timeout=120)
         assert bad.returncode != 0 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr[-500:]
+    # the imagined rung of the saved model on a larger fresh set, with intervals over its 4 trajectories
+    ranker = Path(__file__).parents[1] / "scripts" / "imagined_ranking.py"
+    four, out = tmp_path / "heldout_4.pt", tmp_path / "imagined.json"
+    made = subprocess.run([sys.executable, str(collector), str(tmp_path / "checkpoint.pt"), "--trajectories", "4",
+                           "--seed", "9100", "--out", str(four)], capture_output=True, text=True, timeout=120)
+    assert made.returncode == 0, made.stderr[-2000:]
+    done = subprocess.run([sys.executable, str(ranker), str(tmp_path / "checkpoint.pt"), "--heldout", str(four),
+                           "--samples", "200", "--json", str(out)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "4 held-out trajectories" in done.stdout and "95% bootstrap over trajectories" in done.stdout
+    assert "| test (" in done.stdout and "distance − reward, imagined" in done.stdout
+    payload = json.loads(out.read_text())
+    assert payload["trajectories"] == 4 and payload["samples"] == 200
+    for split in ("train", "test"):
+        d = payload[split]
+        assert -1 <= d["reward_gain_spearman_low"] <= d["reward_gain_spearman_high"] <= 1
+        assert d["pairs"] > 0 and d["goals"]
+    # the recipe's own 2 held-out trajectories: the figures, and why there is no interval
+    small = subprocess.run([sys.executable, str(ranker), str(tmp_path / "checkpoint.pt")], capture_output=True,
+                           text=True, timeout=120)
+    assert small.returncode == 0 and "intervals need at least 4" in small.stdout, small.stderr[-2000:]
+    bad = subprocess.run([sys.executable, str(ranker), str(tmp_path / "none.pt")], capture_output=True, text=True,
+                         timeout=120)
+    assert bad.returncode != 0 and "no checkpoint at" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_freeze_on_fall_beyond_noise_trains_on_through_a_fall_inside_the_noise(tmp_path, monkeypatch, capsys):

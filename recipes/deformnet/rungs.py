@@ -215,7 +215,7 @@ def save_rungs_figure(history: list[dict], path: Path, *, logger=None, step: int
                                       "reward head, train": get("imagined/reward_gain_spearman_train"),
                                       "distance, test": get("imagined/distance_gain_spearman_test"),
                                       "reward head, test": get("imagined/reward_gain_spearman_test")},
-                    "uninformed", "6 imagined: Spearman(predicted gain, true gain)")
+                    "uninformed", "6 imagined: Spearman(gain^, true gain)")
         for key, style in (("distance", "o-"), ("reward", "s-")):
             values = get(f"imagined/{key}_gain_spearman_observed_train")
             if not np.all(np.isnan(values)):
