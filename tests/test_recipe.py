@@ -646,3 +646,44 @@ def test_diagnostics_own_rng_leaves_the_trained_model_as_it_is_whatever_their_si
     assert not same(*shared), "the held-out set's size no longer changes the default's training: update the docs"
     off = trained("off", ["diagnostics.enabled=false"])
     assert same(own[0], off), "with diagnostics.own_rng a run trains as one without diagnostics"
+
+
+def test_abstain_stops_every_episode_when_the_imagined_rankings_interval_reaches_zero(tmp_path):
+    """planning.abstain: the policy's gate is infinite (every evaluation episode stops before acting) exactly when
+    the lower end of the planning head's imagined train-goal interval, from the last measured round, is not above
+    0; the recipe measures that interval and its table says what it decided."""
+    from deformnet_recipes.deformnet.deformnet_utils import (
+        make_env,
+        make_policy,
+        make_representation,
+        make_world_model,
+    )
+
+    cfg = _cfg(tmp_path / "unit", ["planning.abstain=true", "diagnostics.trajectories=4"])
+    env = make_env(cfg)
+    encoder, _ = make_representation(cfg, env)
+    model = make_world_model(cfg, encoder, env)
+    dist, rew = "imagined/distance_gain_spearman_low_train", "imagined/reward_gain_spearman_low_train"
+    rungs = [{dist: 0.3, rew: -0.2}, {"nerf/psnr": 10.0}]
+    assert make_policy(cfg, encoder, model, env, rungs=rungs).stop_margin == 0.0  # 0.3 > 0: the gate as configured
+    assert make_policy(cfg, encoder, model, env, rungs=[*rungs, {dist: 0.0}]).stop_margin == float("inf")
+    assert make_policy(cfg, encoder, model, env, rungs=[{dist: float("nan")}]).stop_margin == float("inf")
+    reward = _cfg(tmp_path / "unit", ["planning.abstain=true", "planning.objective=sum"])
+    assert make_policy(reward, encoder, model, env, rungs=rungs).stop_margin == float("inf")  # the reward head's
+    with pytest.raises(ValueError, match="planning.abstain=true needs imagined/distance_gain_spearman_low_train"):
+        make_policy(cfg, encoder, model, env, rungs=[{"nerf/psnr": 10.0}])
+    plain = _cfg(tmp_path / "unit")
+    assert make_policy(plain, encoder, model, env, rungs=[{dist: -1.0}]).stop_margin == 0.0  # off by default
+
+    deformnet.main(_cfg(tmp_path / "run", ["planning.abstain=true", "diagnostics.trajectories=4", "collect.rounds=0",
+                                           "diagnostics.planner_episodes=0", "evaluation.compare_oracle=false"]))
+    payload = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    low = payload["diagnostics"][-1][dist]
+    assert payload["diagnostics"][-1]["imagined/distance_gain_spearman_high_train"] >= low
+    decision = payload["methods"]["DeformNet"]["gate"]["abstain"]
+    assert decision == {"low": low, "abstained": not low > 0}
+    episodes = payload["methods"]["DeformNet"]["episodes"]
+    if decision["abstained"]:
+        assert all(e["steps"] == 0 and e["stopped"] for e in episodes)
+    assert ("abstained (planning.abstain)" if decision["abstained"] else "acted (planning.abstain)") in \
+        (tmp_path / "run" / "metrics.md").read_text()

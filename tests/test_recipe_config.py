@@ -335,3 +335,19 @@ def test_a_collector_worker_plans_with_the_objective_the_main_process_resolved()
     with pytest.raises(ValueError, match="objective=auto needs the two heads' rankings"):
         utils.make_worker_policy(cfg, env.action_spec, encoder.state_dict(), world_model.state_dict())
     assert utils.planned_objective(None) is None  # random actions: no planner
+
+
+def test_abstain_needs_the_gate_and_intervals_over_enough_held_out_trajectories():
+    ok = ["planning.abstain=true", "diagnostics.trajectories=4"]
+    validate_config(_compose(ok))
+    assert _compose([]).planning.abstain is False  # an option: no preset sets it
+    assert _compose(["preset=cpu_long"]).planning.abstain is False
+    for bad in (["diagnostics.trajectories=3"], ["diagnostics.samples=0"], ["diagnostics.enabled=false"]):
+        with pytest.raises(ValueError, match="planning.abstain=true reads the 95% interval.*trajectories >= 4"):
+            validate_config(_compose([*ok, *bad]))
+    with pytest.raises(ValueError, match="planning.abstain=true abstains through the stop gate"):
+        validate_config(_compose([*ok, "planning.stop_margin=null"]))
+    with pytest.raises(ValueError, match="planning.abstain: expected true or false"):
+        validate_config(_compose(["planning.abstain=maybe"]))
+    with pytest.raises(ValueError, match="diagnostics.samples: expected 0 .* or >= 100"):
+        validate_config(_compose(["diagnostics.samples=10"]))

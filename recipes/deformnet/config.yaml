@@ -154,6 +154,12 @@ planning:
   # with the gate on, also ask the other head (the reward head when planning with the embedding distance, and the
   # reverse) about the chosen action, and stop when either expects no gain
   stop_check: false
+  # abstain (an option, no preset sets it): after each round's diagnostics, act only if the planning head ranks what
+  # actions did on the model's own imagined states, against the train goals, beyond the held-out set's noise: the lower
+  # end of the 95% bootstrap interval of imagined/{distance,reward}_gain_spearman_train above 0; otherwise the stop
+  # gate stops every evaluation episode before it acts (the No-op's cost). Needs the gate (stop_margin not null),
+  # diagnostics.enabled and diagnostics.trajectories >= 4 (docs/learning.md, "The imagined rung")
+  abstain: false
 
 evaluation:
   episodes: 2                # closed-loop episodes on the test goals (paper: 100 trajectories)
@@ -167,6 +173,8 @@ diagnostics:                 # per-round checks of every rung on held-out data (
   trajectories: 2            # held-out random trajectories (never in the replay buffer)
   nerf_frames: 4             # held-out frames rendered for the NeRF check
   planner_episodes: 2        # closed-loop episodes on train and on test goals per round (0: off)
+  samples: 1000              # bootstrap resamples over trajectories for the imagined rung's 95% intervals (with
+                             # trajectories >= 4; 0: none); drawn from their own generator, so they change nothing else
   own_rng: false             # true: the diagnostics draw from a fork of torch's generator, so the first round trains
                              # the same model whatever their size and whether they run (tested); the MPC rounds
                              # after them still depend on them (the env's state after their episodes, the rungs the

@@ -49,6 +49,7 @@ __all__ = [
     "make_losses",
     "make_planner",
     "make_policy",
+    "resolve_abstain",
     "resolve_stop_margin",
     "make_replay_buffer",
     "make_logger",
@@ -188,7 +189,8 @@ def validate_config(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
             raise ValueError(f"{key}: expected a number >= 0, got {value!r}")
-    for key in ("dynamics.decode_initial", "dynamics.reward_compare", "planning.stop_check", "diagnostics.own_rng"):
+    for key in ("dynamics.decode_initial", "dynamics.reward_compare", "planning.stop_check", "diagnostics.own_rng",
+                "planning.abstain"):
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, bool):
             raise ValueError(f"{key}: expected true or false, got {value!r}")
@@ -225,6 +227,19 @@ def validate_config(cfg: DictConfig) -> None:
         raise ValueError("planning.objective=auto picks the head that ranks the held-out states against the train goals "
                          "better, which the diagnostics measure after each round; it needs diagnostics.enabled=true "
                          "(or name the objective: embedding_distance, sum or terminal)")
+    samples = cfg.diagnostics.samples
+    if isinstance(samples, bool) or not isinstance(samples, int) or not (samples == 0 or samples >= 100):
+        raise ValueError(f"diagnostics.samples: expected 0 (no intervals) or >= 100 bootstrap resamples, got {samples!r}")
+    if cfg.planning.abstain:
+        if not cfg.diagnostics.enabled or cfg.diagnostics.trajectories < 4 or samples == 0:
+            raise ValueError("planning.abstain=true reads the 95% interval of the planning head's imagined ranking, which "
+                             "the diagnostics measure after each round over their held-out trajectories; it needs "
+                             "diagnostics.enabled=true, diagnostics.trajectories >= 4 and diagnostics.samples > 0 (got "
+                             f"enabled={cfg.diagnostics.enabled}, trajectories={cfg.diagnostics.trajectories}, "
+                             f"samples={samples})")
+        if cfg.planning.stop_margin is None:
+            raise ValueError("planning.abstain=true abstains through the stop gate, which planning.stop_margin=null "
+                             "turns off; set planning.stop_margin (e.g. 0)")
     margin = cfg.planning.stop_margin
     if margin == "auto":
         if cfg.planning.objective != "embedding_distance":
@@ -619,6 +634,35 @@ def resolve_objective(cfg: DictConfig, rungs: list[dict] | None = None) -> str:
                      "with them yet: name the objective (embedding_distance, sum or terminal)")
 
 
+# planning.abstain: the imagined rung's key of each planning objective's head (the reward-head objectives share one)
+ABSTAIN_KEYS = {"embedding_distance": "imagined/distance_gain_spearman_low_train",
+                "sum": "imagined/reward_gain_spearman_low_train",
+                "terminal": "imagined/reward_gain_spearman_low_train"}
+
+
+def resolve_abstain(cfg: DictConfig, objective: str, rungs: list[dict] | None = None) -> tuple[bool, float | None]:
+    """``(abstain, low)`` for ``planning.abstain``: ``low`` is the lower end of the 95% bootstrap interval of the
+    planning head's imagined ranking on the train goals (:func:`deformnet_rl.diagnostics.imagined_diagnostics`:
+    its predicted gain on the model's open-loop states against the true gain of the held-out actions, within a
+    goal) in the last round in ``rungs`` that measured it; the policy abstains when ``low`` is not above 0 (a NaN
+    included): the model cannot be told, beyond the held-out set's noise, to rank what actions do. The test goals
+    never enter. ``(False, None)`` without ``planning.abstain``.
+
+    Raises:
+        ValueError: ``planning.abstain=true`` without a diagnostics round that measured the interval.
+    """
+    if not cfg.planning.abstain:
+        return False, None
+    key = ABSTAIN_KEYS[objective]
+    for rung in reversed(rungs or []):
+        if key in rung:
+            low = float(rung[key])
+            return not low > 0, low
+    raise ValueError(f"planning.abstain=true needs {key}, the interval the diagnostics measure after each round "
+                     "with diagnostics.trajectories >= 4 and diagnostics.samples > 0; this run or checkpoint has no "
+                     "diagnostics round with it yet: set planning.abstain=false")
+
+
 def planned_objective(policy) -> str | None:
     """The objective ``policy``'s planner scores candidates with (``planning.objective=auto`` resolved); ``None``
     for a policy without a latent planner (random actions, the sim oracle)."""
@@ -685,10 +729,15 @@ def make_policy(cfg: DictConfig, encoder, world_model, env, *, rungs: list[dict]
                              f"version for dynamics.model={cfg.dynamics.model}; add planning.stop_margin=null (as "
                              "method=nerf_dy does)")
         return LatentMPCPolicy(encoder_module, planner)
-    return DeformNetMPCPolicy(encoder_module, world_model, planner,
-                              stop_margin=resolve_stop_margin(cfg, world_model, rungs),
-                              gain_start="decoded" if cfg.dynamics.decode_initial else "encoder",
-                              stop_check=cfg.planning.stop_check)
+    abstain, low = resolve_abstain(cfg, cfg.planning.objective, rungs)
+    # abstaining is the gate at an infinite margin: every evaluation episode stops before its first action (the
+    # collection rounds, which do not read the gate, still act)
+    margin = float("inf") if abstain else resolve_stop_margin(cfg, world_model, rungs)
+    policy = DeformNetMPCPolicy(encoder_module, world_model, planner, stop_margin=margin,
+                                gain_start="decoded" if cfg.dynamics.decode_initial else "encoder",
+                                stop_check=cfg.planning.stop_check)
+    policy.abstain_low = low  # what planning.abstain decided on (None without it), for the results table
+    return policy
 
 
 class _ActionSpecOnly:

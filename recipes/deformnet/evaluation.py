@@ -153,7 +153,15 @@ def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: P
             "one_step_error_norm": last_error_norm(rungs, world_model.embedding_dim),
         }
         source = " (auto: the model's one-step error norm)" if cfg.planning.stop_margin == "auto" else ""
-        if gate["stop_margin"] == float("-inf"):
+        low = getattr(policy, "abstain_low", None)
+        if low is not None:  # planning.abstain: what it read, and whether it stopped every episode
+            gate["abstain"] = {"low": low, "abstained": not low > 0}
+            table += (f"\n\n{label} {'abstained' if not low > 0 else 'acted'} (planning.abstain): the lower end of the "
+                      f"planning head's imagined train-goal rank correlation is {low:+.2f}"
+                      + (", not above 0, so every episode stopped before acting" if not low > 0 else " > 0"))
+        if gate["stop_margin"] == float("inf"):
+            line = "infinite (planning.abstain): every episode stops before its first action"
+        elif gate["stop_margin"] == float("-inf"):
             line = ("open (margin -inf): the predicted gain" + (" of both heads" if gate["stop_check"] else "")
                     + " logged at every step, no episode stopped")
         else:

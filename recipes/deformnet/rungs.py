@@ -137,8 +137,11 @@ def measure_rungs(cfg, encoder, renderer, world_model, heldout: TensorDict, goal
             # MPC rounds') as it was
             device = embeddings.device
             with torch.random.fork_rng(devices=[device.index or 0] if device.type == "cuda" else []):
+                # 95% intervals over the held-out trajectories where there are enough of them (planning.abstain
+                # reads the lower end); the resamples draw from their own numpy generator
+                samples = int(cfg.diagnostics.samples) if B >= 4 else 0
                 imagined = imagined_diagnostics(world_model, embeddings, heldout["action"], goal_embeddings, every,
-                                                int(cfg.planning.horizon))
+                                                int(cfg.planning.horizon), samples=samples, seed=int(cfg.seed))
             out.update({f"imagined/{k}_{split}": v for k, v in imagined.items() if k != "pairs"})
     if closed_loop is not None:
         for split in goals:
