@@ -33,8 +33,7 @@ from scipy.stats import spearmanr
 from deformnet_recipes.deformnet.deformnet_utils import (
     checkpoint_config,
     make_env,
-    make_representation,
-    make_world_model,
+    trained_models,
     unwrapped_env,
 )
 from deformnet_rl.checkpoint import load_checkpoint
@@ -45,11 +44,7 @@ def rank_actions(run: Path, n_random: int, seed: int = 0) -> dict:
     state = load_checkpoint(run / "checkpoint.pt")
     cfg = checkpoint_config(state)
     env = make_env(cfg, goal_split="test", seed=cfg.seed)
-    encoder, _ = make_representation(cfg, env)
-    encoder.load_state_dict(state["encoder"])
-    world_model = make_world_model(cfg, encoder, env)
-    world_model.load_state_dict(state["world_model"])
-    encoder.eval(), world_model.eval()
+    encoder, _, world_model = trained_models(cfg, state, env)
     raw = unwrapped_env(env)
     if not hasattr(raw, "task"):
         raise SystemExit(f"action_ranking: task {cfg.task.name!r} has no scripted goals on a simulator")

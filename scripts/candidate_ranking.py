@@ -40,8 +40,7 @@ from deformnet_envs.synthetic_poke import poke
 from deformnet_recipes.deformnet.deformnet_utils import (
     checkpoint_config,
     make_env,
-    make_representation,
-    make_world_model,
+    trained_models,
 )
 from deformnet_recipes.deformnet.rungs import goal_set
 from deformnet_rl.checkpoint import load_checkpoint
@@ -68,11 +67,7 @@ def main() -> None:
                          "true poke rule")
     torch.manual_seed(0)
     env = make_env(cfg, goal_split="test", seed=0)
-    encoder, _ = make_representation(cfg, env)
-    encoder.load_state_dict(state["encoder"])
-    world_model = make_world_model(cfg, encoder, env)
-    world_model.load_state_dict(state["world_model"])
-    encoder.eval(), world_model.eval()
+    encoder, _, world_model = trained_models(cfg, state, env)
     world_model.imagine_mode = "mode"
     raw = env.base_env._env.unwrapped
     fusion = env.transform[0]

@@ -26,8 +26,7 @@ import torch
 from deformnet_recipes.deformnet.deformnet_utils import (
     checkpoint_config,
     make_env,
-    make_representation,
-    make_world_model,
+    trained_models,
 )
 from deformnet_recipes.deformnet.rungs import goal_set, heldout_states, start_costs, true_costs
 from deformnet_rl.checkpoint import load_checkpoint
@@ -40,11 +39,8 @@ def measure(checkpoint: Path, heldout_path: Path, samples: int, seed: int) -> di
     state = load_checkpoint(checkpoint)
     cfg = checkpoint_config(state)
     env = make_env(cfg, goal_split="train", seed=cfg.seed)
-    encoder, _ = make_representation(cfg, env)
-    encoder.load_state_dict(state["encoder"])
-    world_model = make_world_model(cfg, encoder, env)
-    world_model.load_state_dict(state["world_model"])
-    encoder.cpu().eval(), world_model.cpu().eval()
+    encoder, _, world_model = trained_models(cfg, state, env)
+    encoder.cpu(), world_model.cpu()
     heldout = torch.load(heldout_path, weights_only=False)
     B, T = heldout.batch_size
     clouds, _ = heldout_states(heldout)

@@ -50,6 +50,7 @@ __all__ = [
     "make_planner",
     "make_policy",
     "resolve_abstain",
+    "trained_models",
     "resolve_stop_margin",
     "make_replay_buffer",
     "make_logger",
@@ -120,6 +121,16 @@ def checkpoint_config(state: dict) -> DictConfig:
     if OmegaConf.select(saved, "dynamics") is not None and "decode_initial" not in saved.dynamics:
         saved.dynamics.decode_initial = False  # trained before the option: eq. (4) as written
     return OmegaConf.merge(reference, saved)
+
+
+def trained_models(cfg: DictConfig, state: dict, env):
+    """``(encoder, renderer, world_model)`` built for ``cfg`` and ``env`` with a checkpoint's trained weights
+    (``state``, :func:`deformnet_rl.checkpoint.load_checkpoint`), in eval mode: what its evaluation plans with."""
+    encoder, renderer = make_representation(cfg, env)
+    world_model = make_world_model(cfg, encoder, env)
+    encoder.load_state_dict(state["encoder"])
+    world_model.load_state_dict(state["world_model"])
+    return encoder.eval(), renderer.eval(), world_model.eval()
 
 
 def stored_frames_bound(cfg: DictConfig) -> int:

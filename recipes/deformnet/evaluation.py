@@ -311,8 +311,7 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
     from deformnet_recipes.deformnet.deformnet_utils import (
         checkpoint_config,
         make_env,
-        make_representation,
-        make_world_model,
+        trained_models,
         validate_config,
         write_results,
     )
@@ -336,11 +335,7 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
         OmegaConf.update(cfg, key, yaml.safe_load(value), merge=False)  # "3" -> 3, "null" -> None, as hydra
     validate_config(cfg)
     env = make_env(cfg, goal_split=cfg.evaluation.goal_split, seed=cfg.seed + 1000)
-    encoder, renderer = make_representation(cfg, env)
-    world_model = make_world_model(cfg, encoder, env)
-    encoder.load_state_dict(state["encoder"])
-    world_model.load_state_dict(state["world_model"])
-    encoder.eval(), world_model.eval()
+    encoder, _, world_model = trained_models(cfg, state, env)
     out = _free_evaluation_dir(Path(checkpoint).parent)
     out.mkdir(parents=True)
     (out / "overrides.yaml").write_text(yaml.safe_dump({"checkpoint": str(checkpoint), "overrides": list(overrides)}))
