@@ -651,24 +651,24 @@ ABSTAIN_KEYS = {"embedding_distance": "imagined/distance_gain_spearman_low_train
                 "terminal": "imagined/reward_gain_spearman_low_train"}
 
 
-def resolve_abstain(cfg: DictConfig, objective: str, rungs: list[dict] | None = None) -> tuple[bool, float | None]:
-    """``(abstain, low)`` for ``planning.abstain``: ``low`` is the lower end of the 95% bootstrap interval of the
-    planning head's imagined ranking on the train goals (:func:`deformnet_rl.diagnostics.imagined_diagnostics`:
-    its predicted gain on the model's open-loop states against the true gain of the held-out actions, within a
-    goal) in the last round in ``rungs`` that measured it; the policy abstains when ``low`` is not above 0 (a NaN
-    included): the model cannot be told, beyond the held-out set's noise, to rank what actions do. The test goals
-    never enter. ``(False, None)`` without ``planning.abstain``.
+def resolve_abstain(cfg: DictConfig, rungs: list[dict] | None = None) -> dict | None:
+    """What ``planning.abstain`` decides for ``cfg.planning.objective`` (already resolved): ``{"low", "abstained"}``,
+    ``low`` the lower end of the 95% bootstrap interval of the planning head's imagined ranking on the train goals
+    (:func:`deformnet_rl.diagnostics.imagined_diagnostics`: its predicted gain on the model's open-loop states
+    against the true gain of the held-out actions, within a goal) in the last round in ``rungs`` that measured it;
+    ``abstained`` when ``low`` is not above 0 (a NaN included): the model cannot be told, beyond the held-out set's
+    noise, to rank what actions do. The test goals never enter. ``None`` without ``planning.abstain``.
 
     Raises:
         ValueError: ``planning.abstain=true`` without a diagnostics round that measured the interval.
     """
     if not cfg.planning.abstain:
-        return False, None
-    key = ABSTAIN_KEYS[objective]
+        return None
+    key = ABSTAIN_KEYS[cfg.planning.objective]
     for rung in reversed(rungs or []):
         if key in rung:
             low = float(rung[key])
-            return not low > 0, low
+            return {"low": low, "abstained": not low > 0}
     raise ValueError(f"planning.abstain=true needs {key}, the interval the diagnostics measure after each round "
                      "with diagnostics.trajectories >= 4 and diagnostics.samples > 0; this run or checkpoint has no "
                      "diagnostics round with it yet: set planning.abstain=false")
@@ -740,14 +740,14 @@ def make_policy(cfg: DictConfig, encoder, world_model, env, *, rungs: list[dict]
                              f"version for dynamics.model={cfg.dynamics.model}; add planning.stop_margin=null (as "
                              "method=nerf_dy does)")
         return LatentMPCPolicy(encoder_module, planner)
-    abstain, low = resolve_abstain(cfg, cfg.planning.objective, rungs)
+    abstain = resolve_abstain(cfg, rungs)
     # abstaining is the gate at an infinite margin: every evaluation episode stops before its first action (the
     # collection rounds, which do not read the gate, still act)
-    margin = float("inf") if abstain else resolve_stop_margin(cfg, world_model, rungs)
+    margin = float("inf") if abstain and abstain["abstained"] else resolve_stop_margin(cfg, world_model, rungs)
     policy = DeformNetMPCPolicy(encoder_module, world_model, planner, stop_margin=margin,
                                 gain_start="decoded" if cfg.dynamics.decode_initial else "encoder",
                                 stop_check=cfg.planning.stop_check)
-    policy.abstain_low = low  # what planning.abstain decided on (None without it), for the results table
+    policy.abstain = abstain  # what planning.abstain read and decided (None without it), for the results
     return policy
 
 

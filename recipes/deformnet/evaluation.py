@@ -153,12 +153,12 @@ def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: P
             "one_step_error_norm": last_error_norm(rungs, world_model.embedding_dim),
         }
         source = " (auto: the model's one-step error norm)" if cfg.planning.stop_margin == "auto" else ""
-        low = getattr(policy, "abstain_low", None)
-        if low is not None:  # planning.abstain: what it read, and whether it stopped every episode
-            gate["abstain"] = {"low": low, "abstained": not low > 0}
-            table += (f"\n\n{label} {'abstained' if not low > 0 else 'acted'} (planning.abstain): the lower end of the "
-                      f"planning head's imagined train-goal rank correlation is {low:+.2f}"
-                      + (", not above 0, so every episode stopped before acting" if not low > 0 else " > 0"))
+        abstain = getattr(policy, "abstain", None)
+        if abstain is not None:  # planning.abstain: what it read, and whether it stopped every episode
+            gate["abstain"] = abstain
+            table += (f"\n\n{label} {'abstained' if abstain['abstained'] else 'acted'} (planning.abstain): the lower end "
+                      f"of the planning head's imagined train-goal rank correlation is {abstain['low']:+.2f}"
+                      + (", not above 0, so every episode stopped before acting" if abstain["abstained"] else " > 0"))
         if gate["stop_margin"] == float("inf"):
             line = "infinite (planning.abstain): every episode stops before its first action"
         elif gate["stop_margin"] == float("-inf"):
