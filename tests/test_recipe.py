@@ -626,6 +626,22 @@ def test_representation_rounds_freezes_the_encoder_after_that_many_rounds(tmp_pa
 
 
 
+def test_epochs_grow_each_rounds_updates_with_the_buffer(tmp_path, capsys):
+    """representation.epochs / dynamics.epochs: each round takes that many passes over what the buffer holds then,
+    so the MPC round, with one more trajectory stored, trains more than the first."""
+    cfg = _cfg(tmp_path, ["representation.epochs=2", "dynamics.epochs=1", "evaluation.episodes=1",
+                          "evaluation.compare_random=false", "evaluation.compare_oracle=false",
+                          "diagnostics.enabled=false"])
+    deformnet.main(cfg)
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    progress, stored = state["progress"], state["buffer_len"]  # 4 trajectories of 3 steps at the end
+    rep, dyn = progress["schedule"]["representation"], progress["schedule"]["dynamics"]
+    assert stored == 12 and rep == [9, 12]  # 2 passes over 9, then 12 transitions, 2 frames an update
+    assert dyn == [3, 3]  # one pass over 9 and 12 transitions, 2 sequences of 2 an update, rounded up
+    assert progress["rep_updates"] == sum(rep) and progress["dyn_updates"] == sum(dyn)
+    assert "round 1: 12 stored transitions; 12 representation and 3 dynamics updates this round" in capsys.readouterr().out
+
+
 def test_diagnostics_own_rng_leaves_the_trained_model_as_it_is_whatever_their_size(tmp_path):
     """diagnostics.own_rng=true: 2 or 3 held-out trajectories, or none, train the same first-round model (they
     draw from a fork of torch's generator); with the default (false) the extra trajectory's draws move the

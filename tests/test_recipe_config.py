@@ -72,6 +72,9 @@ def test_added_key_is_rejected_by_validation():
         ("collect.buffer_size=359", r"collect.buffer_size=359 holds fewer frames than this run stores \(up to 360"),
         ("collect.rounds=-1", r"collect.rounds: expected an integer >= 0"),
         ("collect.trajectories_per_round=1.5", r"collect.trajectories_per_round: expected an integer >= 0"),
+        ("representation.epochs=0", r"representation.epochs: expected a positive number of passes .* got 0"),
+        ("dynamics.epochs=many", r"dynamics.epochs: expected a positive number of passes .* got 'many'"),
+        ("dynamics.epochs=nan", r"dynamics.epochs: expected a positive number of passes .* got nan"),
     ],
 )
 def test_bad_values_are_named(override, message):
@@ -351,3 +354,23 @@ def test_abstain_needs_the_gate_and_intervals_over_enough_held_out_trajectories(
         validate_config(_compose(["planning.abstain=maybe"]))
     with pytest.raises(ValueError, match="diagnostics.samples: expected 0 .* or >= 100"):
         validate_config(_compose(["diagnostics.samples=10"]))
+
+
+def test_epochs_make_each_rounds_updates_follow_the_buffer_and_null_keeps_updates():
+    from deformnet_recipes.deformnet.deformnet_utils import extend_schedule, round_updates
+
+    cfg = _compose(["representation.batch_size=2", "dynamics.batch_size=16", "dynamics.sequence_length=4"])
+    assert cfg.representation.epochs is None and cfg.dynamics.epochs is None  # the default: `updates` per round
+    assert round_updates(cfg, "representation", 150) == cfg.representation.updates
+    cfg.representation.epochs, cfg.dynamics.epochs = 2.5, 1
+    assert round_updates(cfg, "representation", 150) == 188  # ceil(2.5 x 150 / 2)
+    assert round_updates(cfg, "dynamics", 150) == 3  # ceil(150 / (16 x 4))
+    assert round_updates(cfg, "representation", 450) == 563  # three times the data, three times the updates
+    with pytest.raises(ValueError, match="representation.epochs=2.5: the replay buffer is empty"):
+        round_updates(cfg, "representation", 0)
+    # the schedule is recorded once per round; a checkpoint from before it trained its rounds with `updates`
+    progress = {}
+    assert extend_schedule(cfg, progress, 1, 200) == {"representation": 250, "dynamics": 4}
+    assert progress["schedule"] == {"representation": [cfg.representation.updates, 250],
+                                    "dynamics": [cfg.dynamics.updates, 4]}
+    assert extend_schedule(cfg, progress, 1, 999) == {"representation": 250, "dynamics": 4}  # kept, not recomputed

@@ -65,7 +65,9 @@ collect:
 representation:
   deformation_dim: 64
   appearance_dim: 16
-  updates: 300               # NeRFLoss gradient steps
+  updates: 300               # NeRFLoss gradient steps per training round
+  epochs: null               # instead of `updates`: passes over the stored transitions per round (the paper's unit),
+                             # updates = ceil(epochs x stored / batch_size), so they grow with the data (null: `updates`)
   rounds: null               # train the representation in the first N training rounds only (null: every round);
                              # later rounds train the dynamics on the frozen encoder (Sec. III-C's "then we freeze").
                              # best: every round until the held-out encoder rho (diagnostics) falls below an earlier
@@ -105,7 +107,9 @@ dynamics:
   hidden_dim: 200
   num_categoricals: 32
   num_classes: 32
-  updates: 300
+  updates: 300               # RSSM gradient steps per training round
+  epochs: null               # instead of `updates`: passes over the stored transitions per round,
+                             # updates = ceil(epochs x stored / (batch_size x sequence_length)) (null: `updates`)
   batch_size: 16             # sequences per step
   sequence_length: 4         # SliceSampler slice length
   lr: 6.0e-4

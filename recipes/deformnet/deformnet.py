@@ -29,6 +29,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     check_ray_backend,
     clone_state,
     diagnostics_rng,
+    extend_schedule,
     fall_is_within_noise,
     is_better_representation,
     load_resume_checkpoint,
@@ -292,7 +293,9 @@ def main(cfg: DictConfig) -> dict:
     progress = {"round": 0, "collected": 0, "next_traj_id": 0, "rep_updates": 0, "dyn_updates": 0,
                 # representation.rounds=best: the best round so far, the round it froze at, extra dynamics updates
                 "rep_best": None, "rep_frozen_at": None, "rep_discarded": None, "rep_within_noise": [],
-                "dyn_refit": 0}
+                "dyn_refit": 0,
+                # each round's updates per stage (<stage>.epochs makes them follow the buffer; resume reads them back)
+                "schedule": {"representation": [], "dynamics": []}}
     keep_best = cfg.representation.rounds == "best"
     best_key = BEST_BY[cfg.representation.best_by]  # the diagnostics figure rounds=best compares
     best_state: dict | None = None  # the best round's encoder and NeRF weights (representation.rounds=best)
@@ -500,8 +503,14 @@ def main(cfg: DictConfig) -> dict:
             # train_order=sequential (paper Sec. III-C): the representation first, then the dynamics on the
             # frozen encoder's embeddings, re-encoded once. interleaved (Sec. IV-D): a block of each in turn,
             # the buffer re-encoded after every representation block.
+            # this round's updates of each stage: <stage>.updates, or <stage>.epochs over what the buffer holds now
+            this_round = extend_schedule(cfg, progress, round_, len(sequences))
             rep_target = representation_target(cfg, round_, progress)  # representation.rounds: when it freezes
-            dyn_target = (round_ + 1) * cfg.dynamics.updates + progress["dyn_refit"]
+            dyn_target = sum(progress["schedule"]["dynamics"][:round_ + 1]) + progress["dyn_refit"]
+            if main_rank and (cfg.representation.epochs is not None or cfg.dynamics.epochs is not None):
+                print(f"round {round_}: {len(sequences)} stored transitions; {this_round['representation']} "
+                      f"representation and {this_round['dynamics']} dynamics updates this round (epochs: "
+                      f"{cfg.representation.epochs}, {cfg.dynamics.epochs})")
             block = cfg.train_block
             encoder.train(), renderer.train(), world_model.train()
             bar = tqdm(total=rep_target + dyn_target, initial=progress["rep_updates"] + progress["dyn_updates"],
@@ -592,14 +601,14 @@ def main(cfg: DictConfig) -> dict:
                                          "vs_best": {k: v for k, v in measured.items() if "rho_minus_best" in k}}
             progress["rep_frozen_at"] = best["round"]
             progress["rep_updates"] = best["rep_updates"]
-            progress["dyn_refit"] += cfg.dynamics.updates
+            progress["dyn_refit"] += this_round["dynamics"]
             if main_rank:
                 vs = progress["rep_discarded"]["vs_best"]
                 noise = (f" ({vs['encoder/rho_minus_best']:+.3f} [{vs['encoder/rho_minus_best_low']:+.3f}, "
                          f"{vs['encoder/rho_minus_best_high']:+.3f}] on the same held-out states)") if vs else ""
                 print(f"representation.rounds=best: round {round_}'s {best_key} {rho:.3f} < round {best['round']}'s "
                       f"{best['rho']:.3f}{noise}: back to round {best['round']}'s encoder and NeRF, frozen from now on; "
-                      f"the dynamics re-fit to them ({cfg.dynamics.updates} updates) and the round is measured "
+                      f"the dynamics re-fit to them ({this_round['dynamics']} updates) and the round is measured "
                       "again")
             periodic_checkpoint.force()
         progress["round"] = round_ + 1

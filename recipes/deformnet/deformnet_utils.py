@@ -216,6 +216,8 @@ def validate_config(cfg: DictConfig) -> None:
     if not isinstance(timeout, (int, float)) or isinstance(timeout, bool) or not timeout > 0:
         raise ValueError(f"distributed.timeout_s: expected a positive number of seconds, got {timeout!r}")
     planner_seed(cfg)  # a bad planning.seed stops here, before any collection
+    for stage in ("representation", "dynamics"):
+        round_updates(cfg, stage, 1)  # a bad <stage>.epochs stops here too
     rep_rounds = cfg.representation.rounds
     if cfg.representation.best_by not in BEST_BY:
         raise ValueError(f"representation.best_by: expected one of {sorted(BEST_BY)}, got "
@@ -570,7 +572,46 @@ def representation_target(cfg: DictConfig, round_: int, progress: dict) -> int:
         frozen_at = progress.get("rep_frozen_at")
         rounds = None if frozen_at is None else frozen_at + 1
     done = round_ + 1 if rounds is None else min(round_ + 1, rounds)
-    return done * cfg.representation.updates
+    return sum(progress["schedule"]["representation"][:done])
+
+
+# the transitions one update of each stage draws: NeRF frames, or RSSM sequences times their length
+def _drawn_per_update(cfg: DictConfig, stage: str) -> int:
+    if stage == "representation":
+        return cfg.representation.batch_size
+    return cfg.dynamics.batch_size * cfg.dynamics.sequence_length
+
+
+def round_updates(cfg: DictConfig, stage: str, stored: int) -> int:
+    """The gradient steps one training round of ``stage`` (``"representation"`` or ``"dynamics"``) takes.
+
+    ``<stage>.epochs`` null: ``<stage>.updates``, whatever the buffer holds. A number: the paper's unit, that many
+    passes over the ``stored`` transitions, rounded up: ``epochs * stored / drawn``, where one update draws
+    ``representation.batch_size`` frames or ``dynamics.batch_size * dynamics.sequence_length`` transitions. The
+    count then grows with the data (more random trajectories, every MPC round), and ``<stage>.updates`` is unused.
+    """
+    section = cfg[stage]
+    epochs = section.get("epochs")
+    if epochs is None:
+        return int(section.updates)
+    if isinstance(epochs, bool) or not isinstance(epochs, (int, float)) or not math.isfinite(epochs) or epochs <= 0:
+        raise ValueError(f"{stage}.epochs: expected a positive number of passes over the buffer or null, got {epochs!r}")
+    if stored <= 0:
+        raise ValueError(f"{stage}.epochs={epochs}: the replay buffer is empty, there is nothing to make epochs over")
+    return max(1, math.ceil(epochs * stored / _drawn_per_update(cfg, stage)))
+
+
+def extend_schedule(cfg: DictConfig, progress: dict, round_: int, stored: int) -> dict[str, int]:
+    """Record in ``progress["schedule"]`` each stage's updates for round ``round_`` (from the ``stored``
+    transitions, :func:`round_updates`), once per round, and return them. A checkpoint written before the schedule
+    was recorded trained its earlier rounds with ``<stage>.updates`` each: those rounds are filled in with it."""
+    schedule = progress.setdefault("schedule", {"representation": [], "dynamics": []})
+    for stage, counts in schedule.items():
+        while len(counts) < round_:
+            counts.append(int(cfg[stage].updates))
+        if len(counts) == round_:
+            counts.append(round_updates(cfg, stage, stored))
+    return {stage: counts[round_] for stage, counts in schedule.items()}
 
 
 # representation.best_by: the diagnostics key that representation.rounds=best compares between rounds

@@ -34,6 +34,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_nerf_loss,
     make_replay_buffer,
     make_representation,
+    round_updates,
 )
 from deformnet_recipes.ppo.ppo import (
     evaluate_and_write,
@@ -85,7 +86,9 @@ def _train_encoder(cfg: DictConfig, env, out: Path, logger) -> tuple[MultiViewCN
                                                                   "appearance_latent"])
     loss = make_nerf_loss(cfg, module, renderer)
     optim = torch.optim.Adam(loss.parameters(), lr=r.lr)
-    updates = (cfg.collect.rounds + 1) * r.updates  # DeformNet's representation updates over all its rounds
+    # DeformNet's representation updates over all its rounds (with representation.epochs, counted on the random data
+    # for every round: NeRF-RL collects no MPC data)
+    updates = (cfg.collect.rounds + 1) * round_updates(cfg, "representation", len(sequences))
     t0 = time.perf_counter()
     for step in tqdm(range(updates), desc="NeRF (image encoder)", unit="update"):
         losses = loss(nerf_frames(frames.sample(), r.train_on_next))
