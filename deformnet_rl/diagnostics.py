@@ -45,6 +45,7 @@ __all__ = [
     "reward_diagnostics",
     "imagined_diagnostics",
     "pairwise_chamfer",
+    "pairwise_d2cd",
     "pairwise_soft_iou",
 ]
 
@@ -128,17 +129,33 @@ def pairwise_chamfer(particles_a, particles_b) -> np.ndarray:
     ``A * B`` pairs cost ``A + B`` tree builds and as many batched queries (for the relabeling pool,
     thousands of stored states against 64 goals, that was the slow part); the queries use every core.
     """
+    a, b = _particle_stacks(particles_a, particles_b, "pairwise_chamfer")
+    return _directed(a, b) + _directed(b, a).T
+
+
+def pairwise_d2cd(particles_a, particles_b) -> np.ndarray:
+    """``(A, B)`` D2CD (metres) from every set of ``a`` to every set of ``b`` taken as the target point set: the
+    mean distance of a point of ``a[i]`` to its nearest point of ``b[j]``, :func:`deformnet_rl.metrics.d2cd` with a
+    point target, one half of :func:`pairwise_chamfer`. Not symmetric."""
+    return _directed(*_particle_stacks(particles_a, particles_b, "pairwise_d2cd"))
+
+
+def _particle_stacks(particles_a, particles_b, name: str) -> tuple[np.ndarray, np.ndarray]:
     a = np.asarray(torch.as_tensor(particles_a, dtype=torch.float64))
     b = np.asarray(torch.as_tensor(particles_b, dtype=torch.float64))
     if a.ndim != 3 or b.ndim != 3 or a.shape[-1] != 3 or b.shape[-1] != 3:
-        raise ValueError(f"pairwise_chamfer: expected two (n, P, 3) stacks, got {a.shape} and {b.shape}")
-    (A, P, _), (B, Q, _) = a.shape, b.shape
-    out = np.zeros((A, B))
-    flat_a, flat_b = a.reshape(-1, 3), b.reshape(-1, 3)
-    for j in range(B):  # a -> b[j], every a at once
-        out[:, j] += cKDTree(b[j]).query(flat_a, k=1, workers=-1)[0].reshape(A, P).mean(1)
-    for i in range(A):  # b -> a[i], every b at once
-        out[i, :] += cKDTree(a[i]).query(flat_b, k=1, workers=-1)[0].reshape(B, Q).mean(1)
+        raise ValueError(f"{name}: expected two (n, P, 3) stacks, got {a.shape} and {b.shape}")
+    return a, b
+
+
+def _directed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(A, B)``: the mean nearest-neighbour distance from the points of ``a[i]`` to those of ``b[j]``; one k-d
+    tree per set of ``b``, queried with every point of ``a`` at once."""
+    (A, P, _), B = a.shape, b.shape[0]
+    flat_a = a.reshape(-1, 3)
+    out = np.empty((A, B))
+    for j in range(B):
+        out[:, j] = cKDTree(b[j]).query(flat_a, k=1, workers=-1)[0].reshape(A, P).mean(1)
     return out
 
 

@@ -21,7 +21,7 @@ from deformnet_rl.diagnostics import (
     reward_diagnostics,
 )
 from deformnet_rl.latent_dynamics import LatentDynamicsEnsemble
-from deformnet_rl.metrics import chamfer_distance, soft_iou
+from deformnet_rl.metrics import chamfer_distance, d2cd, soft_iou
 from deformnet_rl.modules import ConditionalNeRF, NeRFRenderer, PointNetEncoder
 from deformnet_rl.modules.rendering import ray_box_intersection, sample_stratified
 from deformnet_rl.objectives.dynamics_loss import DeformNetDynamicsLoss
@@ -183,8 +183,16 @@ def test_relabeling_costs_follow_the_task_metric():
     np.testing.assert_allclose(batched(x, y).numpy(), 1.0 - soft_iou(x, y, bounds, 8).numpy())
     pairwise, batched = relabel_costs(OmegaConf.create({"task": {"metrics": ["chamfer_distance"]}}), env)
     np.testing.assert_allclose(np.diag(pairwise(x, y)), chamfer_distance(x, y).numpy(), rtol=1e-5)
-    # a region goal (D2CD) is not a state: no relabeling
-    assert relabel_costs(OmegaConf.create({"task": {"metrics": ["d2cd"]}}), env) is None
+    # a region goal (D2CD) is not a state: no relabeling, unless a stored state's grains serve as the target set
+    off = OmegaConf.create({"task": {"metrics": ["d2cd"]}, "dynamics": {"relabel_regions": False}})
+    assert relabel_costs(off, env) is None
+    pairwise, batched = relabel_costs(OmegaConf.merge(off, {"dynamics": {"relabel_regions": True}}), env)
+    matrix = pairwise(x, y)
+    expected = np.array([[float(d2cd(x[i], y[j])) for j in range(3)] for i in range(3)])
+    np.testing.assert_allclose(matrix, expected, rtol=1e-5)
+    assert not np.allclose(matrix, matrix.T)  # not symmetric: from the state to the goal's grains
+    np.testing.assert_allclose(batched(x, y).numpy(), np.diag(expected), rtol=1e-5)
+    np.testing.assert_allclose(pairwise(x, x).diagonal(), 0.0, atol=1e-12)  # a state is its own goal at cost 0
 
 
 def _wm(**kwargs):

@@ -75,6 +75,7 @@ def test_added_key_is_rejected_by_validation():
         ("representation.epochs=0", r"representation.epochs: expected a positive number of passes .* got 0"),
         ("dynamics.epochs=many", r"dynamics.epochs: expected a positive number of passes .* got 'many'"),
         ("dynamics.epochs=nan", r"dynamics.epochs: expected a positive number of passes .* got nan"),
+        ("dynamics.relabel_regions=yes", r"dynamics.relabel_regions: expected true or false, got 'yes'"),
     ],
 )
 def test_bad_values_are_named(override, message):

@@ -119,6 +119,8 @@ dynamics:
   relabel_fraction: 0.5      # share of sequences whose goal is a stored state (hindsight; CD and SIoU tasks, not D2CD regions)
   relabel_goals: 64          # size of the pool of stored states used as relabeled goals
   future_relabel_fraction: 0.0  # share whose goal is the sequence's own last state (HER "future"; CD and SIoU tasks)
+  relabel_regions: false     # D2CD tasks (goal regions): relabel too, a stored state's grains as the target set (D2CD
+                             # to its particles; the goal twins are such states); false: no relabeling on those tasks
   action_frequencies: 0      # positional encoding of the action in the recurrent model (0: raw)
   reward_compare: true       # reward head also reads e^ - e_g (predicted embedding against the goal's)
   lambda_prior: 0.0          # weight of one-step prior predictions of embedding and reward (0: eq. 4 only)

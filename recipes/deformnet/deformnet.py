@@ -76,9 +76,14 @@ from deformnet_rl.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from deformnet_rl.diagnostics import encoder_rank_difference, pairwise_chamfer, pairwise_soft_iou
+from deformnet_rl.diagnostics import (
+    encoder_rank_difference,
+    pairwise_chamfer,
+    pairwise_d2cd,
+    pairwise_soft_iou,
+)
 from deformnet_rl.distributed import DistributedContext
-from deformnet_rl.metrics import chamfer_distance, soft_iou
+from deformnet_rl.metrics import chamfer_distance, d2cd, soft_iou
 from deformnet_rl.relabeling import GoalPool, GoalRelabeler
 from deformnet_rl.scoring import cost_of
 
@@ -103,11 +108,14 @@ def relabel_costs(cfg: DictConfig, env):
     Returns ``(pairwise, batched)``: ``pairwise(a (A, P, 3), b (B, P, 3)) -> (A, B)`` numpy costs for the
     goal pool and ``batched(x (n, P, 3), y (n, P, 3)) -> (n,)`` for HER's "future" goals, in the task's
     unit: Chamfer distance in metres, or ``1 - SIoU`` on the env's SIoU grid. D2CD tasks (a goal region,
-    not a state) have none.
+    not a state) have none, unless ``dynamics.relabel_regions``: then a stored state's particles are the target set
+    (D2CD to them, in metres; the task's goal twins are such states, their grains inside the region).
     """
     metric = cfg.task.metrics[0]
     if metric == "chamfer_distance":
         return pairwise_chamfer, chamfer_distance
+    if metric == "d2cd" and cfg.dynamics.relabel_regions:
+        return pairwise_d2cd, d2cd
     if metric == "soft_iou":
         bounds, resolution = unwrapped_env(env).soft_iou_grid
         return (lambda a, b: 1.0 - pairwise_soft_iou(a, b, bounds, resolution),
@@ -305,7 +313,8 @@ def main(cfg: DictConfig) -> dict:
     relabel_cost = relabel_costs(cfg, env) if wants_relabel else None
     relabel = relabel_cost is not None
     if wants_relabel and not relabel:
-        print(f"goal relabeling off: the goals of {cfg.task.name} are regions ({cfg.task.metrics[0]}), not states")
+        print(f"goal relabeling off: the goals of {cfg.task.name} are regions ({cfg.task.metrics[0]}), not states "
+              "(dynamics.relabel_regions=true relabels with stored states' grains as the target set)")
     relabeler = GoalRelabeler(cfg.dynamics.relabel_fraction if relabel else 0.0,
                               reward_scale=cfg.dynamics.reward_scale, seed=cfg.seed + ranks.rank,
                               future_fraction=cfg.dynamics.future_relabel_fraction if relabel else 0.0,

@@ -201,7 +201,7 @@ def validate_config(cfg: DictConfig) -> None:
         if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
             raise ValueError(f"{key}: expected a number >= 0, got {value!r}")
     for key in ("dynamics.decode_initial", "dynamics.reward_compare", "planning.stop_check", "diagnostics.own_rng",
-                "planning.abstain"):
+                "planning.abstain", "dynamics.relabel_regions"):
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, bool):
             raise ValueError(f"{key}: expected true or false, got {value!r}")
