@@ -575,13 +575,6 @@ def representation_target(cfg: DictConfig, round_: int, progress: dict) -> int:
     return sum(progress["schedule"]["representation"][:done])
 
 
-# the transitions one update of each stage draws: NeRF frames, or RSSM sequences times their length
-def _drawn_per_update(cfg: DictConfig, stage: str) -> int:
-    if stage == "representation":
-        return cfg.representation.batch_size
-    return cfg.dynamics.batch_size * cfg.dynamics.sequence_length
-
-
 def round_updates(cfg: DictConfig, stage: str, stored: int) -> int:
     """The gradient steps one training round of ``stage`` (``"representation"`` or ``"dynamics"``) takes.
 
@@ -598,7 +591,8 @@ def round_updates(cfg: DictConfig, stage: str, stored: int) -> int:
         raise ValueError(f"{stage}.epochs: expected a positive number of passes over the buffer or null, got {epochs!r}")
     if stored <= 0:
         raise ValueError(f"{stage}.epochs={epochs}: the replay buffer is empty, there is nothing to make epochs over")
-    return max(1, math.ceil(epochs * stored / _drawn_per_update(cfg, stage)))
+    drawn = section.batch_size * (section.sequence_length if stage == "dynamics" else 1)  # transitions per update
+    return max(1, math.ceil(epochs * stored / drawn))
 
 
 def extend_schedule(cfg: DictConfig, progress: dict, round_: int, stored: int) -> dict[str, int]:
