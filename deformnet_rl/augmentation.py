@@ -4,8 +4,9 @@ For a task whose scene (material, tools, simulation domain, workspace, camera ri
 90-degree turns about z, a transition and its turned copy are equally valid: turning every position (point
 clouds, particles, camera poses) and mapping the action by the task's :meth:`rotated_action` gives what the
 turned action does to the turned start. Images stay as they are: turning the cameras with the scene leaves
-what each camera sees unchanged. Pinch's start cube is itself symmetric, so every turned copy of a first
-step is one more first step from the true start state: four times the data near the start for free.
+what each camera sees unchanged. The start states of the tasks that declare the symmetry (Pinch's cube, Push's
+towel, Pile's layer) are themselves symmetric, so every turned copy of a first step is one more first step from
+the true start state: four times the data near the start for free.
 
 No library provides this for TensorDict transitions with camera poses; the transform is a few exact
 matrix products.

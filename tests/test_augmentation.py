@@ -1,4 +1,4 @@
-"""Quarter-turn augmentation of transitions (deformnet_rl.augmentation) and Pinch's rotated action."""
+"""Quarter-turn augmentation of transitions (deformnet_rl.augmentation) and the tasks' rotated actions."""
 from __future__ import annotations
 
 import numpy as np
@@ -89,11 +89,39 @@ def test_pinch_rotated_action_turns_the_centre_and_the_yaw():
     assert PinchTask.__new__(PinchTask).rotation_symmetric
 
 
+@pytest.mark.parametrize("task_name", ["push", "pile"])
+def test_push_and_pile_rotated_actions_turn_their_start_and_end_points(task_name):
+    from deformnet_envs.tasks.pile import PileTask
+    from deformnet_envs.tasks.push import PushTask
+
+    cls = {"push": PushTask, "pile": PileTask}[task_name]
+    task = cls.__new__(cls)  # the action map needs no preset or simulator
+    a = np.array([0.6, 0.2, -0.4, 0.9] if task_name == "push" else [0.6, 0.2, -0.4], dtype=np.float32)
+    b = task.rotated_action(a, 1)
+    assert b.dtype == np.float32
+    p, q = task.to_physical(a), task.to_physical(b)
+    # every point of the primitive turns by 90 degrees about z, (x, y) -> (-y, x); Pile's sweep keeps its length
+    points = [("x0", "y0"), ("x1", "y1")] if task_name == "push" else [("x0", "y0")]
+    for x, y in points:
+        assert np.allclose([q[x], q[y]], [-p[y], p[x]])
+    if task_name == "pile":
+        assert q["delta_d"] == pytest.approx(p["delta_d"])
+    batch = np.random.default_rng(0).uniform(-1, 1, (50, a.size)).astype(np.float32)
+    four = batch
+    for _ in range(4):
+        four = task.rotated_action(four, 1)
+        assert np.all(np.abs(four) <= 1.0)
+    np.testing.assert_allclose(four, batch, atol=1e-6)
+    np.testing.assert_allclose(task.rotated_action(batch, 3), task.rotated_action(task.rotated_action(batch, 2), 1),
+                               atol=1e-6)
+    assert task.rotation_symmetric
+
+
 def test_tasks_without_the_symmetry_say_so():
     from deformnet_envs.tasks import rotation_symmetric_tasks
     from deformnet_envs.tasks.poke import PokeTask
 
-    assert rotation_symmetric_tasks() == ["pinch"]
+    assert rotation_symmetric_tasks() == ["pinch", "push", "pile"]
     poke = PokeTask.__new__(PokeTask)
     assert not poke.rotation_symmetric
     with pytest.raises(NotImplementedError, match="task 'poke' declares no rotation symmetry"):

@@ -136,6 +136,30 @@ def test_pile_goal_replays_exactly(pile):
 
 
 # -- Transport -------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("task, action, floor_factor", [
+    # a long push that folds the towel's edge: the cloth is sensitive (the same push moved by 0.01 lands 2.4 mm
+    # away), so the turned result is within twice the floor, not at it (measured 4.0 mm, floor 2.5 mm)
+    ("push", [0.1, -0.94, 0.51, 0.08], 2.0),
+    ("pile", [0.21, 0.46, 0.09], 1.3),  # grains: at the floor (measured 3.1 mm, floor 2.7 mm)
+])
+def test_the_turned_primitive_on_the_start_gives_the_turned_result(task, action, floor_factor, request):
+    # collect.rotation_augmentation rests on this: from the (symmetric) start state, the task's rotated action
+    # gives the first result turned by 90 degrees, to the particle-sampling floor (the start against itself
+    # turned), while the unturned results differ by several times that.
+    from deformnet_rl.augmentation import quarter_turn_matrix
+
+    env = request.getfixturevalue(task)
+    action = np.asarray(action, dtype=np.float32)
+    obs0, _ = env.reset(seed=0)
+    turn = quarter_turn_matrix(1, torch.float64).numpy()
+    floor = _cd(obs0["particles"] @ turn.T, obs0["particles"])
+    after, *_ = env.step(action)
+    env.reset(seed=0)
+    turned, *_ = env.step(env.task.rotated_action(action, 1))
+    assert _cd(after["particles"] @ turn.T, turned["particles"]) < floor_factor * floor
+    assert _cd(after["particles"], turned["particles"]) > 4 * floor
+
+
 def test_transport_reward_is_d2cd_to_the_goal_region(transport):
     from deformnet_envs.tasks.transport import REGIONS, DiscRegion
 

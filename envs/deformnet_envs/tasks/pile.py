@@ -59,6 +59,15 @@ class PileTask(DeformableTask):
         end = np.asarray(start) + p["delta_d"] * along(yaw)
         return sweep_board(sim, start, tuple(end), yaw, self.motion)
 
+    def rotated_action(self, action: np.ndarray, quarter_turns: int) -> np.ndarray:
+        # The layer, the domain and the workspace are centred on the z axis and the board faces the centre from
+        # wherever it starts, so a quarter turn maps its start (x, y) -> (-y, x) and keeps the sweep's length.
+        # (A start exactly at the centre faces +x whatever the turn; random and planned actions never hit it.)
+        a = np.array(action, dtype=np.float64, copy=True)
+        for _ in range(int(quarter_turns) % 4):
+            a[..., 0], a[..., 1] = -a[..., 1].copy(), a[..., 0].copy()
+        return a.astype(np.asarray(action).dtype)
+
     def goal_scripts(self) -> dict[str, list[list[float]]]:
         # Start 7 cm out; from two or more sides move 4 cm in (the faces stop 2 cm from the centre), from
         # one side 6 cm. Deeper converging pushes leave no room for the grains: they spill round the board.

@@ -73,6 +73,18 @@ class PushTask(DeformableTask):
         sim.park_tools()
         return substeps
 
+    def rotated_action(self, action: np.ndarray, quarter_turns: int) -> np.ndarray:
+        # The towel, the stick's square footprint, the domain and the workspace are centred on the z axis, so a
+        # quarter turn maps both ends of the push, (x, y) -> (-y, x); the stick never yaws. On the simulator the
+        # turned push gives the turned result to within what the cloth's own sensitivity allows (measured over
+        # 8 random pushes: 3.8 mm CD on average with a 2.5 mm floor, against 1.7 mm for the same push moved by
+        # 0.01 and 7.6 mm for the unturned result).
+        a = np.array(action, dtype=np.float64, copy=True)
+        for _ in range(int(quarter_turns) % 4):
+            for x, y in ((0, 1), (2, 3)):
+                a[..., x], a[..., y] = -a[..., y].copy(), a[..., x].copy()
+        return a.astype(np.asarray(action).dtype)
+
     def goal_scripts(self) -> dict[str, list[list[float]]]:
         return {
             "shift_x": [[-1.0, 0.0, -0.3, 0.0]],
