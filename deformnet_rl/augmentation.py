@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 import torch
 from tensordict import NestedKey, TensorDictBase
 
-__all__ = ["POSITION_KEYS", "POSE_KEYS", "rotate_about_z", "quarter_turn_matrix"]
+__all__ = ["POSITION_KEYS", "POSE_KEYS", "rotate_about_z", "quarter_turn_matrix", "turned_step_distances"]
 
 # entries whose last dimension starts with world xyz (point clouds (..., N, 6), particles (..., P, 3))
 POSITION_KEYS: tuple[NestedKey, ...] = ("point_cloud", "goal_point_cloud", "particles", "goal_particles",
@@ -88,3 +88,31 @@ def rotate_about_z(
         action = out.get(action_key)
         out.set(action_key, torch.as_tensor(rotate_action(action, k), dtype=action.dtype, device=action.device))
     return out
+
+
+def turned_step_distances(env, action, *, seed: int = 0) -> dict[str, float]:
+    """How well a task's ``rotated_action`` holds on its simulator: Chamfer distances (m) from one step.
+
+    ``env`` is an unwrapped ``deformnet_envs`` env (``reset``/``step`` returning ``particles``, and ``task``);
+    from ``env.reset(seed=seed)`` it steps ``action`` and, from the same start, ``task.rotated_action(action, 1)``.
+    Returns ``floor`` (the start against itself turned: the particle-sampling floor), ``turned`` (the first result
+    turned by 90 degrees against the second: near ``floor`` when the symmetry holds) and ``unturned`` (the two
+    results as they are: several times ``floor`` for an action that moves the material off-centre). Check a new
+    task's declaration with a few random actions before turning ``collect.rotation_augmentation`` on for it.
+    """
+    import numpy as np
+
+    from deformnet_rl.metrics import chamfer_distance
+
+    def cd(a, b) -> float:
+        return float(chamfer_distance(torch.as_tensor(a), torch.as_tensor(b)))
+
+    action = np.asarray(action, dtype=np.float32)
+    turn = quarter_turn_matrix(1, torch.float64).numpy()
+    start, _ = env.reset(seed=seed)
+    after, *_ = env.step(action)
+    env.reset(seed=seed)
+    turned, *_ = env.step(env.task.rotated_action(action, 1))
+    return {"floor": cd(start["particles"] @ turn.T, start["particles"]),
+            "turned": cd(after["particles"] @ turn.T, turned["particles"]),
+            "unturned": cd(after["particles"], turned["particles"])}

@@ -68,6 +68,21 @@ def test_rotate_about_z_rejects_entries_without_xyz_or_poses():
         rotate_about_z(TensorDict({"extrinsics": torch.zeros(2, 3, 4)}, [2]), 1, lambda a, k: a)
 
 
+def _assert_quarter_turns_form_a_group(task, action_dim: int):
+    """Four quarter turns of any action in the box give it back, every turn stays in the box, and k turns are
+    k single ones."""
+    batch = np.random.default_rng(0).uniform(-1, 1, (50, action_dim)).astype(np.float32)
+    four = batch
+    for _ in range(4):
+        four = task.rotated_action(four, 1)
+        assert np.all(np.abs(four) <= 1.0)
+    np.testing.assert_allclose(four, batch, atol=1e-6)
+    for k in (2, 3):
+        np.testing.assert_allclose(task.rotated_action(batch, k),
+                                   task.rotated_action(task.rotated_action(batch, k - 1), 1), atol=1e-6)
+    assert task.rotation_symmetric
+
+
 def test_pinch_rotated_action_turns_the_centre_and_the_yaw():
     task = PinchTask.__new__(PinchTask)  # the action map needs no preset or simulator
     a = np.array([0.6, 0.2, -1.0, 0.3, -0.6], dtype=np.float32)
@@ -78,15 +93,7 @@ def test_pinch_rotated_action_turns_the_centre_and_the_yaw():
     p, q = task.to_physical(a), task.to_physical(b)
     assert np.allclose([q["x"], q["y"]], [-p["y"], p["x"]])
     assert np.isclose(np.cos(2 * (q["r_z"] - p["r_z"] - np.pi / 2)), 1.0)
-    batch = np.random.default_rng(0).uniform(-1, 1, (50, 5)).astype(np.float32)
-    four = batch
-    for _ in range(4):
-        four = task.rotated_action(four, 1)
-        assert np.all(np.abs(four) <= 1.0)
-    np.testing.assert_allclose(four, batch, atol=1e-6)
-    np.testing.assert_allclose(task.rotated_action(batch, 2), task.rotated_action(task.rotated_action(batch, 1), 1),
-                               atol=1e-6)
-    assert PinchTask.__new__(PinchTask).rotation_symmetric
+    _assert_quarter_turns_form_a_group(task, 5)
 
 
 @pytest.mark.parametrize("task_name", ["push", "pile"])
@@ -106,15 +113,7 @@ def test_push_and_pile_rotated_actions_turn_their_start_and_end_points(task_name
         assert np.allclose([q[x], q[y]], [-p[y], p[x]])
     if task_name == "pile":
         assert q["delta_d"] == pytest.approx(p["delta_d"])
-    batch = np.random.default_rng(0).uniform(-1, 1, (50, a.size)).astype(np.float32)
-    four = batch
-    for _ in range(4):
-        four = task.rotated_action(four, 1)
-        assert np.all(np.abs(four) <= 1.0)
-    np.testing.assert_allclose(four, batch, atol=1e-6)
-    np.testing.assert_allclose(task.rotated_action(batch, 3), task.rotated_action(task.rotated_action(batch, 2), 1),
-                               atol=1e-6)
-    assert task.rotation_symmetric
+    _assert_quarter_turns_form_a_group(task, a.size)
 
 
 def test_tasks_without_the_symmetry_say_so():

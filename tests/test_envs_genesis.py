@@ -126,17 +126,11 @@ def test_a_pinch_on_the_turned_scene_is_the_turned_pinch(pinch):
     # collect.rotation_augmentation rests on this: the rotated action from the (symmetric) start cube gives
     # the start result turned by 90 degrees, to the particle-sampling floor (the start cube against itself
     # turned: measured 2.9 mm CD), while the unturned results differ by several times that.
-    from deformnet_rl.augmentation import quarter_turn_matrix
+    from deformnet_rl.augmentation import turned_step_distances
 
-    action = np.array([0.6, 0.2, -1.0, 0.3, -0.6], dtype=np.float32)
-    obs0, _ = pinch.reset(seed=0)
-    turn = quarter_turn_matrix(1, torch.float64).numpy()
-    floor = _cd(obs0["particles"] @ turn.T, obs0["particles"])
-    after, *_ = pinch.step(action)
-    pinch.reset(seed=0)
-    turned, *_ = pinch.step(pinch.task.rotated_action(action, 1))
-    assert _cd(after["particles"] @ turn.T, turned["particles"]) < 1.3 * floor
-    assert _cd(after["particles"], turned["particles"]) > 4 * floor
+    d = turned_step_distances(pinch, [0.6, 0.2, -1.0, 0.3, -0.6])
+    assert d["turned"] < 1.3 * d["floor"]
+    assert d["unturned"] > 4 * d["floor"]
 
 
 def test_a_goal_script_replayed_reaches_its_goal(pinch):

@@ -146,18 +146,11 @@ def test_the_turned_primitive_on_the_start_gives_the_turned_result(task, action,
     # collect.rotation_augmentation rests on this: from the (symmetric) start state, the task's rotated action
     # gives the first result turned by 90 degrees, to the particle-sampling floor (the start against itself
     # turned), while the unturned results differ by several times that.
-    from deformnet_rl.augmentation import quarter_turn_matrix
+    from deformnet_rl.augmentation import turned_step_distances
 
-    env = request.getfixturevalue(task)
-    action = np.asarray(action, dtype=np.float32)
-    obs0, _ = env.reset(seed=0)
-    turn = quarter_turn_matrix(1, torch.float64).numpy()
-    floor = _cd(obs0["particles"] @ turn.T, obs0["particles"])
-    after, *_ = env.step(action)
-    env.reset(seed=0)
-    turned, *_ = env.step(env.task.rotated_action(action, 1))
-    assert _cd(after["particles"] @ turn.T, turned["particles"]) < floor_factor * floor
-    assert _cd(after["particles"], turned["particles"]) > 4 * floor
+    d = turned_step_distances(request.getfixturevalue(task), action)
+    assert d["turned"] < floor_factor * d["floor"]
+    assert d["unturned"] > 4 * d["floor"]
 
 
 def test_transport_reward_is_d2cd_to_the_goal_region(transport):
