@@ -63,7 +63,7 @@ def test_short_random_trajectories_and_rotation_augmentation_errors(tmp_path):
     assert state["progress"]["collected"] == 3 and state["buffer_len"] == 3 * 2  # 3 trajectories of 2 steps
     # SyntheticPoke's scene has no quarter-turn symmetry: asking for the augmentation stops before any run
     with pytest.raises(SystemExit, match=r"collect.rotation_augmentation: task 'synthetic_poke' declares no "
-                                         r"rotation symmetry; tasks that do: \['pinch'\]"):
+                                         r"rotation symmetry; tasks that do: \['pinch', 'push', 'pile'\]"):
         deformnet.main(_cfg(tmp_path / "rot", ["collect.rotation_augmentation=true"]))
     assert not (tmp_path / "rot" / "checkpoint.pt").exists()
 
