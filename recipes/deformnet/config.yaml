@@ -47,7 +47,7 @@ env:
 collect:
   random_trajectories: 8     # paper: 100
   rotation_augmentation: false  # also store each trajectory turned by 90/180/270 degrees about z (4x the
-                             # data; tasks with that symmetry: pinch; deformnet_rl.augmentation)
+                             # data; tasks with that symmetry: pinch, push, pile; deformnet_rl.augmentation)
   random_steps: null         # primitives per random trajectory (null: env.max_steps); fewer, shorter
                              # trajectories put more of the data near the start state
   rounds: 1                  # MPC data-collection rounds after the first training
