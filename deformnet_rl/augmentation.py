@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
+import numpy as np
 import torch
 from tensordict import NestedKey, TensorDictBase
 
@@ -100,8 +101,6 @@ def turned_step_distances(env, action, *, seed: int = 0) -> dict[str, float]:
     results as they are: several times ``floor`` for an action that moves the material off-centre). Check a new
     task's declaration with a few random actions before turning ``collect.rotation_augmentation`` on for it.
     """
-    import numpy as np
-
     from deformnet_rl.metrics import chamfer_distance
 
     def cd(a, b) -> float:

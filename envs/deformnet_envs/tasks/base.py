@@ -164,6 +164,17 @@ def declares_rotation_symmetry(task_cls: type) -> bool:
     return task_cls.rotated_action is not DeformableTask.rotated_action
 
 
+def quarter_turned_points(action: np.ndarray, xy_pairs, quarter_turns: int) -> np.ndarray:
+    """A float64 copy of ``action (..., d)`` whose ``(x, y)`` components at each index pair of ``xy_pairs`` are
+    turned by ``quarter_turns * 90`` degrees about the world z axis, ``(x, y) -> (-y, x)`` per turn: the shared part
+    of the tasks' :meth:`DeformableTask.rotated_action` (the normalised box ``[-1, 1]^2`` maps onto itself)."""
+    a = np.array(action, dtype=np.float64, copy=True)
+    for _ in range(int(quarter_turns) % 4):
+        for x, y in xy_pairs:
+            a[..., x], a[..., y] = -a[..., y].copy(), a[..., x].copy()
+    return a
+
+
 def frame_xy(yaw: float) -> tuple[np.ndarray, np.ndarray]:
     """Unit x and y axes ``(3,)`` of a frame turned by ``yaw`` about world z."""
     c, s = math.cos(yaw), math.sin(yaw)

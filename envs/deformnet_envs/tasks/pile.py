@@ -16,7 +16,7 @@ import math
 import numpy as np
 
 from deformnet_envs.backends.base import SceneSpec, SimBackend
-from deformnet_envs.tasks.base import DeformableTask
+from deformnet_envs.tasks.base import DeformableTask, quarter_turned_points
 from deformnet_envs.tasks.grains import (
     GRAIN_MOTION,
     along,
@@ -63,10 +63,7 @@ class PileTask(DeformableTask):
         # The layer, the domain and the workspace are centred on the z axis and the board faces the centre from
         # wherever it starts, so a quarter turn maps its start (x, y) -> (-y, x) and keeps the sweep's length.
         # (A start exactly at the centre faces +x whatever the turn; random and planned actions never hit it.)
-        a = np.array(action, dtype=np.float64, copy=True)
-        for _ in range(int(quarter_turns) % 4):
-            a[..., 0], a[..., 1] = -a[..., 1].copy(), a[..., 0].copy()
-        return a.astype(np.asarray(action).dtype)
+        return quarter_turned_points(action, ((0, 1),), quarter_turns).astype(np.asarray(action).dtype)
 
     def goal_scripts(self) -> dict[str, list[list[float]]]:
         # Start 7 cm out; from two or more sides move 4 cm in (the faces stop 2 cm from the centre), from

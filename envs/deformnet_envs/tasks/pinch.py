@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 from deformnet_envs.backends.base import MaterialSpec, SceneSpec, SimBackend, ToolSpec
-from deformnet_envs.tasks.base import DeformableTask, frame_xy
+from deformnet_envs.tasks.base import DeformableTask, frame_xy, quarter_turned_points
 
 __all__ = ["PinchTask"]
 
@@ -100,9 +100,8 @@ class PinchTask(DeformableTask):
         # The cube, the domain and the workspace are centred on the z axis and the two fingers are equal,
         # so a quarter turn maps the gripper centre (x, y) -> (-y, x) and its yaw to yaw + 90 degrees,
         # which is r_z + 1 wrapped into [-1, 1] (a yaw and the yaw + 180 degrees are the same grip).
-        a = np.array(action, dtype=np.float64, copy=True)
+        a = quarter_turned_points(action, ((0, 1),), quarter_turns)
         for _ in range(int(quarter_turns) % 4):
-            a[..., 0], a[..., 1] = -a[..., 1].copy(), a[..., 0].copy()
             a[..., 3] = np.where(a[..., 3] + 1.0 <= 1.0, a[..., 3] + 1.0, a[..., 3] - 1.0)
         return a.astype(np.asarray(action).dtype)
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from deformnet_envs.backends.base import ClothSpec, SceneSpec, SimBackend, ToolSpec
-from deformnet_envs.tasks.base import DeformableTask, top_under_footprint
+from deformnet_envs.tasks.base import DeformableTask, quarter_turned_points, top_under_footprint
 
 __all__ = ["PushTask"]
 
@@ -79,11 +79,7 @@ class PushTask(DeformableTask):
         # turned push gives the turned result to within what the cloth's own sensitivity allows (measured over
         # 8 random pushes: 3.8 mm CD on average with a 2.5 mm floor, against 1.7 mm for the same push moved by
         # 0.01 and 7.6 mm for the unturned result).
-        a = np.array(action, dtype=np.float64, copy=True)
-        for _ in range(int(quarter_turns) % 4):
-            for x, y in ((0, 1), (2, 3)):
-                a[..., x], a[..., y] = -a[..., y].copy(), a[..., x].copy()
-        return a.astype(np.asarray(action).dtype)
+        return quarter_turned_points(action, ((0, 1), (2, 3)), quarter_turns).astype(np.asarray(action).dtype)
 
     def goal_scripts(self) -> dict[str, list[list[float]]]:
         return {
