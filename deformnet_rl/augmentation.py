@@ -100,8 +100,17 @@ def turned_step_distances(env, action, *, seed: int = 0) -> dict[str, float]:
     turned by 90 degrees against the second: near ``floor`` when the symmetry holds) and ``unturned`` (the two
     results as they are: several times ``floor`` for an action that moves the material off-centre). Check a new
     task's declaration with a few random actions before turning ``collect.rotation_augmentation`` on for it.
+
+    Raises:
+        ValueError: ``env`` has no ``task``, or its task declares no rotation symmetry (before any step).
     """
     from deformnet_rl.metrics import chamfer_distance
+
+    task = getattr(env, "task", None)
+    if task is None or not getattr(task, "rotation_symmetric", False):
+        name = getattr(task, "name", None)
+        raise ValueError(f"turned_step_distances: {'the env has no task' if task is None else f'task {name!r}'} "
+                         "declares no rotation symmetry (no rotated_action); nothing was stepped")
 
     def cd(a, b) -> float:
         return float(chamfer_distance(torch.as_tensor(a), torch.as_tensor(b)))
@@ -111,7 +120,7 @@ def turned_step_distances(env, action, *, seed: int = 0) -> dict[str, float]:
     start, _ = env.reset(seed=seed)
     after, *_ = env.step(action)
     env.reset(seed=seed)
-    turned, *_ = env.step(env.task.rotated_action(action, 1))
+    turned, *_ = env.step(task.rotated_action(action, 1))
     return {"floor": cd(start["particles"] @ turn.T, start["particles"]),
             "turned": cd(after["particles"] @ turn.T, turned["particles"]),
             "unturned": cd(after["particles"], turned["particles"])}

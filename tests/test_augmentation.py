@@ -125,3 +125,21 @@ def test_tasks_without_the_symmetry_say_so():
     assert not poke.rotation_symmetric
     with pytest.raises(NotImplementedError, match="task 'poke' declares no rotation symmetry"):
         poke.rotated_action(np.zeros(3), 1)
+
+
+def test_turned_step_distances_refuses_a_task_without_the_symmetry_before_stepping():
+    from deformnet_envs.tasks.poke import PokeTask
+    from deformnet_rl.augmentation import turned_step_distances
+
+    class Env:  # stands in for a simulator env: any reset or step is a failure
+        task = PokeTask.__new__(PokeTask)
+
+        def reset(self, **kwargs):
+            raise AssertionError("stepped")
+
+        step = reset
+
+    with pytest.raises(ValueError, match="task 'poke' declares no rotation symmetry"):
+        turned_step_distances(Env(), [0.0, 0.0])
+    with pytest.raises(ValueError, match="the env has no task"):
+        turned_step_distances(object(), [0.0, 0.0])
