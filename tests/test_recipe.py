@@ -703,3 +703,45 @@ def test_abstain_stops_every_episode_when_the_imagined_rankings_interval_reaches
         assert all(e["steps"] == 0 and e["stopped"] for e in episodes)
     assert ("abstained (planning.abstain)" if decision["abstained"] else "acted (planning.abstain)") in \
         (tmp_path / "run" / "metrics.md").read_text()
+
+
+def test_stop_check_auto_keeps_the_check_unless_the_train_goals_end_lower_without_it(tmp_path, monkeypatch):
+    """planning.stop_check=auto: the run's own evaluation first runs the train goals with the check and without
+    it, on the seeds ``deformnet-rl evaluate evaluation.goal_split=train planning.stop_check=true|false`` uses,
+    and keeps the check unless the mean cost without it is strictly lower (ties keep it)."""
+    from deformnet_recipes.deformnet import evaluation
+    from deformnet_recipes.deformnet.evaluation import evaluate_checkpoint
+
+    deformnet.main(_cfg(tmp_path, ["planning.stop_check=auto", "collect.rounds=0", "diagnostics.planner_episodes=0",
+                                   "evaluation.compare_random=false", "evaluation.compare_oracle=false"]))
+    gate = json.loads((tmp_path / "metrics.json").read_text())["methods"]["DeformNet"]["gate"]
+    choice = gate["stop_check_auto"]
+    assert choice["episodes"] == 2 and choice["seed"] == 1000 and choice["cost_metric"] == "chamfer_distance"
+    assert gate["stop_check"] is (not choice["without_check"] < choice["with_check"])
+    assert f"DeformNet's check {'kept' if gate['stop_check'] else 'dropped'} (planning.stop_check=auto)" in \
+        (tmp_path / "metrics.md").read_text()
+    # the two means are what evaluating the saved model on the train goals shows, with and without the check
+    for check, key in ((True, "with_check"), (False, "without_check")):
+        again = evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), [
+            "evaluation.goal_split=train", "evaluation.compare_random=false", f"planning.stop_check={str(check).lower()}"])
+        assert again["DeformNet"]["summary"]["chamfer_distance"]["mean"] == pytest.approx(100 * choice[key])
+
+    # the rule itself, on made-up costs: the check goes only when the train goals end strictly lower without it
+    def fake_costs(costs):
+        def evaluate_policy(env, policy, episodes, max_steps, *, seed, desc=""):
+            return [{"chamfer_distance": c} for c in costs[policy.stop_check]], []
+        return evaluate_policy
+
+    cfg = _cfg(tmp_path / "unit", ["planning.stop_check=auto"])
+    from deformnet_recipes.deformnet.deformnet_utils import make_env, make_representation, make_world_model
+
+    env = make_env(cfg)
+    encoder, _ = make_representation(cfg, env)
+    model = make_world_model(cfg, encoder, env)
+    for costs, kept in (({True: [0.2, 0.4], False: [0.1, 0.4]}, False), ({True: [0.2, 0.4], False: [0.4, 0.2]}, True),
+                        ({True: [0.1, 0.1], False: [0.3, 0.1]}, True)):
+        monkeypatch.setattr(evaluation, "evaluate_policy", fake_costs(costs))
+        assert evaluation.choose_stop_check(cfg, encoder, model, env=env)["stop_check"] is kept
+    with pytest.raises(ValueError, match="planning.stop_check=auto chooses the check of the stop gate"):
+        evaluation.choose_stop_check(_cfg(tmp_path / "unit", ["planning.stop_check=auto", "planning.stop_margin=null"]),
+                                     encoder, model, env=env)

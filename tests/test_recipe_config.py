@@ -199,12 +199,15 @@ def test_stop_check_is_a_checked_bool_off_by_default_and_needs_the_gate():
     long = _compose(["preset=cpu_long"])  # the long preset asks both heads (docs/learning.md, "Asking the other head too")
     assert long.planning.stop_check is True and long.planning.stop_margin == 0.0
     validate_config(long)
-    with pytest.raises(ValueError, match="planning.stop_check: expected true or false, got 'maybe'"):
+    with pytest.raises(ValueError, match="planning.stop_check: expected true, false or auto, got 'maybe'"):
         validate_config(_compose(["planning.stop_check=maybe"]))
+    validate_config(_compose(["preset=cpu_long", "planning.stop_check=auto"]))  # chosen on the train goals
     cfg = _compose(["planning.stop_check=true", "planning.stop_margin=null"])
     # checked before anything is built (the encoder, model and env are never touched)
     with pytest.raises(ValueError, match="planning.stop_check=true: the check is part of the stop gate"):
         make_policy(cfg, None, None, None)
+    with pytest.raises(ValueError, match="planning.stop_check=auto: the check is part of the stop gate"):
+        make_policy(_compose(["planning.stop_check=auto", "planning.stop_margin=null"]), None, None, None)
 
 
 def test_the_long_preset_runs_the_diagnostics_on_their_own_generator_and_the_others_share_it():

@@ -158,7 +158,9 @@ planning:
   # gain larger than the model's typical error; needs objective=embedding_distance and diagnostics.enabled)
   stop_margin: 0.0
   # with the gate on, also ask the other head (the reward head when planning with the embedding distance, and the
-  # reverse) about the chosen action, and stop when either expects no gain
+  # reverse) about the chosen action, and stop when either expects no gain. auto: before the evaluation, run the
+  # train goals with the check and without it (evaluation.episodes each, the same seeds) and keep it unless the mean
+  # cost without it is strictly lower; the training, the collection and the diagnostics' closed loop use the check
   stop_check: false
   # abstain (an option, no preset sets it): after each round's diagnostics, act only if the planning head ranks what
   # actions did on the model's own imagined states, against the train goals, beyond the held-out set's noise: the lower

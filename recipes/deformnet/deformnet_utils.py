@@ -200,11 +200,13 @@ def validate_config(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
             raise ValueError(f"{key}: expected a number >= 0, got {value!r}")
-    for key in ("dynamics.decode_initial", "dynamics.reward_compare", "planning.stop_check", "diagnostics.own_rng",
+    for key in ("dynamics.decode_initial", "dynamics.reward_compare", "diagnostics.own_rng",
                 "planning.abstain", "dynamics.relabel_regions"):
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, bool):
             raise ValueError(f"{key}: expected true or false, got {value!r}")
+    if not isinstance(cfg.planning.stop_check, bool) and cfg.planning.stop_check != "auto":
+        raise ValueError(f"planning.stop_check: expected true, false or auto, got {cfg.planning.stop_check!r}")
     for key in ("collect.ray.num_cpus", "collect.ray.memory_gb"):
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
@@ -759,8 +761,9 @@ def make_policy(cfg: DictConfig, encoder, world_model, env, *, rungs: list[dict]
     error, :func:`resolve_stop_margin`; ``planning.objective=auto`` its two heads' rankings,
     :func:`resolve_objective`)."""
     if cfg.planning.stop_check and cfg.planning.stop_margin is None and cfg.planner not in ("random", "sim_oracle"):
-        raise ValueError("planning.stop_check=true: the check is part of the stop gate, which planning.stop_margin=null "
-                         "turns off; set planning.stop_margin (e.g. 0) or planning.stop_check=false")
+        raise ValueError(f"planning.stop_check={str(cfg.planning.stop_check).lower()}: the check is part of the stop "
+                         "gate, which planning.stop_margin=null turns off; set planning.stop_margin (e.g. 0) or "
+                         "planning.stop_check=false")
     if cfg.planner == "sim_oracle":
         return make_oracle_policy(cfg, env)
     if cfg.planning.objective == "auto" and cfg.planner != "random":
@@ -781,7 +784,9 @@ def make_policy(cfg: DictConfig, encoder, world_model, env, *, rungs: list[dict]
     margin = float("inf") if abstain and abstain["abstained"] else resolve_stop_margin(cfg, world_model, rungs)
     policy = DeformNetMPCPolicy(encoder_module, world_model, planner, stop_margin=margin,
                                 gain_start="decoded" if cfg.dynamics.decode_initial else "encoder",
-                                stop_check=cfg.planning.stop_check)
+                                # auto: the check until the evaluation chooses (evaluation.choose_stop_check); the
+                                # collection rounds do not read the gate, the diagnostics' closed loop does
+                                stop_check=cfg.planning.stop_check is not False)
     policy.abstain = abstain  # what planning.abstain read and decided (None without it), for the results
     return policy
 

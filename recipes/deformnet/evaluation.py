@@ -5,12 +5,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 from torchrl.envs import TransformedEnv
 from tqdm.auto import tqdm
 
 from deformnet_recipes.deformnet.deformnet_utils import (
     ENV_METRICS,
     last_error_norm,
+    make_env,
     make_oracle_policy,
     make_policy,
     method_label,
@@ -18,7 +20,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
 )
 from deformnet_rl.scoring import cost_of, cost_reduction, results_table, step_ratios, step_table, summarise
 
-__all__ = ["check_same_start_states", "compare_methods", "compare_policies", "evaluate_checkpoint", "evaluate_policy", "noop_episodes",
+__all__ = ["check_same_start_states", "choose_stop_check", "compare_methods", "compare_policies", "evaluate_checkpoint", "evaluate_policy", "noop_episodes",
            "save_episode_strip", "save_step_figure", "save_model_figures"]
 
 
@@ -139,6 +141,10 @@ def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: P
     A gated policy's entry also holds ``"gate"``: the margin it stopped at (``stop_margin``), ``stop_check``,
     and the model's ``one_step_error_norm`` when the rungs measured it (what ``auto`` resolves to, so
     ``scripts/stop_gate.py --margin auto`` can replay it on an evaluation run with ``stop_margin=-inf``)."""
+    choice = None
+    if cfg.planning.stop_check == "auto" and cfg.planner not in ("random", "sim_oracle"):
+        choice = choose_stop_check(cfg, encoder, world_model, rungs=rungs)
+        cfg = OmegaConf.merge(cfg, {"planning": {"stop_check": choice["stop_check"]}})
     policy = make_policy(cfg, encoder, world_model, env, rungs=rungs)
     results, table = compare_policies(cfg, env, {label: policy}, strips_dir=strips_dir, logger=logger)
     planned = planned_objective(policy)
@@ -152,6 +158,8 @@ def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: P
             "stop_margin": policy.stop_margin, "stop_check": policy.stop_check,
             "one_step_error_norm": last_error_norm(rungs, world_model.embedding_dim),
         }
+        if choice is not None:
+            gate["stop_check_auto"] = choice
         source = " (auto: the model's one-step error norm)" if cfg.planning.stop_margin == "auto" else ""
         abstain = getattr(policy, "abstain", None)
         if abstain is not None:  # planning.abstain: what it read, and whether it stopped every episode
@@ -170,7 +178,47 @@ def compare_methods(cfg, env, encoder, world_model, label: str, *, strips_dir: P
         norm = gate["one_step_error_norm"]
         table += (f"\n\n{label}'s stop gate: {line}"
                   + (f"; one-step error norm {norm:.3g}" if norm is not None and not source else ""))
+        if choice is not None:
+            table += (f"\n\n{label}'s check {'kept' if choice['stop_check'] else 'dropped'} (planning.stop_check=auto): "
+                      f"mean {choice['cost_metric']} on the train goals {choice['with_check']:.4g} with the check, "
+                      f"{choice['without_check']:.4g} without ({choice['episodes']} episodes each, seed "
+                      f"{choice['seed']})")
     return results, table
+
+
+def choose_stop_check(cfg, encoder, world_model, *, rungs: list[dict] | None = None, env=None) -> dict:
+    """``planning.stop_check=auto``: keep the gate's check unless the closed loop on the **train goals** ends
+    lower without it.
+
+    Both policies run ``evaluation.episodes`` episodes on the train goals, episode ``i`` seeded ``seed + 1000 +
+    i`` for both (the seeds the test evaluation uses, on the other split), so the choice is what ``deformnet-rl
+    evaluate evaluation.goal_split=train planning.stop_check=true|false`` on the saved model would show. Ties keep
+    the check. ``env``: the train-goal env to run on (default: a new one, ``make_env(cfg, goal_split="train",
+    seed=cfg.seed + 1000)``, as that command builds).
+
+    Returns ``{"stop_check", "with_check", "without_check", "cost_metric", "episodes", "seed"}``: the choice and
+    the two mean costs it compared.
+
+    Raises:
+        ValueError: the gate is off (``planning.stop_margin=null``), so there is no check to choose.
+    """
+    if cfg.planning.stop_margin is None:
+        raise ValueError("planning.stop_check=auto chooses the check of the stop gate, which planning.stop_margin=null "
+                         "turns off; set planning.stop_margin (e.g. 0) or planning.stop_check=false")
+    seed, metrics = cfg.seed + 1000, list(cfg.task.metrics)
+    if env is None:
+        env = make_env(cfg, goal_split="train", seed=seed)
+    means, cost_name = {}, None
+    for check in (True, False):
+        run_cfg = OmegaConf.merge(cfg, {"planning": {"stop_check": check}})
+        policy = make_policy(run_cfg, encoder, world_model, env, rungs=rungs)
+        rows, _ = evaluate_policy(env, policy, cfg.evaluation.episodes, cfg.env.max_steps, seed=seed,
+                                  desc=f"stop_check=auto (train goals, check {'on' if check else 'off'})")
+        costs = [cost_of(r, metrics) for r in rows]
+        cost_name = costs[0][0]
+        means[check] = float(np.mean([c for _, c in costs]))
+    return {"stop_check": not means[False] < means[True], "with_check": means[True], "without_check": means[False],
+            "cost_metric": cost_name, "episodes": int(cfg.evaluation.episodes), "seed": seed}
 
 
 def compare_policies(cfg, env, policies: dict, *, strips_dir: Path | None = None, logger=None):
