@@ -420,7 +420,9 @@ def gate_replay(episodes: Sequence[Mapping], metrics: Sequence[str], margin: flo
     decision). A gate with ``margin`` ends an episode before the first decision whose gain is ``<= margin``,
     so its final cost is the trace's value at that decision; the policy's choices up to there are the same
     (it acts the same until it stops), so the replay is what the gated run gives, without re-running the
-    simulator. Use it to see what the gate does, not to pick a margin on the goals it is scored on. With
+    simulator: exactly for the first episode; for later ones only in distribution where the planner draws from a
+    generator that runs on across episodes (the recipe's: after an episode the gate cut short, the gated run's
+    planner has drawn less than the open run's). Use it to see what the gate does, not to pick a margin on the goals it is scored on. With
     ``check`` it replays ``planning.stop_check`` too: rows also carry ``predicted_gain_check`` (the other
     head's gain), and a decision stops when either gain is ``<=`` its margin (``margin``, 0 for the check).
 

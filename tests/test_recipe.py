@@ -745,3 +745,41 @@ def test_stop_check_auto_keeps_the_check_unless_the_train_goals_end_lower_withou
     with pytest.raises(ValueError, match="planning.stop_check=auto chooses the check of the stop gate"):
         evaluation.choose_stop_check(_cfg(tmp_path / "unit", ["planning.stop_check=auto", "planning.stop_margin=null"]),
                                      encoder, model, env=env)
+
+
+def test_ensemble_gate_script_trains_members_and_replays_their_gate_on_the_open_episodes(tmp_path):
+    """scripts/ensemble_gate.py: members trained on a copy of the run's buffer (the run's files only read), the
+    run's policy evaluated with the gate open exactly as ``deformnet-rl evaluate planning.stop_margin=-inf
+    planning.stop_check=true`` does (the members draw from a fork of the generator), and gates that ask the
+    members too stop no later than the run's own."""
+    from deformnet_recipes.deformnet.evaluation import evaluate_checkpoint
+    from deformnet_rl.scoring import gate_replay
+
+    deformnet.main(_cfg(tmp_path, ["collect.rounds=0", "diagnostics.planner_episodes=0",
+                                   "evaluation.compare_random=false", "evaluation.compare_oracle=false"]))
+    storage = tmp_path / "buffer" / "storage"
+    before = {p: p.stat().st_mtime_ns for p in storage.rglob("*") if p.is_file()}
+    command = [sys.executable, "scripts/ensemble_gate.py", str(tmp_path / "checkpoint.pt"), "--members", "1",
+               "--split", "train"]
+    first = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+    assert first.returncode == 0, first.stderr
+    assert "member 1/1" in first.stderr and "| + members, both heads |" in first.stdout
+    assert {p: p.stat().st_mtime_ns for p in storage.rglob("*") if p.is_file()} == before
+    out = json.loads((tmp_path / "ensemble_gate" / "train.json").read_text())
+    episodes, gates = out["episodes"], out["gates"]
+    opened = evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), [
+        "evaluation.goal_split=train", "evaluation.compare_random=false", "planning.stop_margin=-inf",
+        "planning.stop_check=true"])["DeformNet"]["episodes"]
+    for mine, theirs in zip(episodes, opened, strict=True):
+        assert mine["actions"] == theirs["actions"] and mine["predicted_gain"] == theirs["predicted_gain"]
+        assert len(mine["member_gains"]) == len(mine["predicted_gain"]) and len(mine["member_gains"][0]) == 1
+    assert gates["gate + check (the run's)"]["costs"] == gate_replay(episodes, ["chamfer_distance"], 0.0,
+                                                                     check=True)["costs"]
+    for name in ("+ members, both heads", "+ members, embedding distance"):
+        assert all(a <= b for a, b in zip(gates[name]["steps"], gates["gate + check (the run's)"]["steps"],
+                                          strict=True))
+    assert all(s == 3 for s in gates["no gate"]["steps"])
+    again = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)  # the saved members are reused
+    assert again.returncode == 0, again.stderr
+    assert "member 1/1" not in again.stderr
+    assert json.loads((tmp_path / "ensemble_gate" / "train.json").read_text())["gates"] == gates

@@ -102,6 +102,21 @@ def nerf_frames(sample: TensorDictBase, use_next: bool) -> TensorDictBase:
     return frames
 
 
+def dynamics_update(cfg: DictConfig, sequences, relabeler: GoalRelabeler, loss, optim, world_model) -> dict:
+    """One dynamics update: a batch of stored sequences (this rank's share), its rewards scaled by
+    ``dynamics.reward_scale`` and goals relabeled, a step of ``optim`` on ``loss``'s ``loss_*`` terms (gradient norm
+    clipped at 100). Returns ``loss``'s output."""
+    batch = sequences.sample().reshape(-1, cfg.dynamics.sequence_length)
+    batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg.dynamics.reward_scale)
+    losses = loss(relabeler(batch))
+    total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+    optim.zero_grad()
+    total.backward()
+    torch.nn.utils.clip_grad_norm_(world_model.parameters(), 100.0)
+    optim.step()
+    return losses
+
+
 def relabel_costs(cfg: DictConfig, env):
     """The task cost between stored states for goal relabeling, or None where a goal is not a state.
 
@@ -121,6 +136,25 @@ def relabel_costs(cfg: DictConfig, env):
         return (lambda a, b: 1.0 - pairwise_soft_iou(a, b, bounds, resolution),
                 lambda x, y: 1.0 - soft_iou(x, y, bounds, resolution))
     return None
+
+
+def make_relabeler(cfg: DictConfig, env, *, seed: int, pool_seed: int, verbose: bool = True
+                   ) -> tuple[GoalRelabeler, GoalPool | None]:
+    """The dynamics batches' goal relabeler (``dynamics.relabel_fraction``, ``dynamics.future_relabel_fraction``)
+    and its goal pool, or a relabeler of fraction 0 and ``None`` where the task's goals are not states
+    (:func:`relabel_costs`; said once when ``verbose``). ``seed``: the relabeler's draws; ``pool_seed``: the pool's."""
+    wants_relabel = cfg.dynamics.relabel_fraction > 0 or cfg.dynamics.future_relabel_fraction > 0
+    relabel_cost = relabel_costs(cfg, env) if wants_relabel else None
+    relabel = relabel_cost is not None
+    if wants_relabel and not relabel and verbose:
+        print(f"goal relabeling off: the goals of {cfg.task.name} are regions ({cfg.task.metrics[0]}), not states "
+              "(dynamics.relabel_regions=true relabels with stored states' grains as the target set)")
+    relabeler = GoalRelabeler(cfg.dynamics.relabel_fraction if relabel else 0.0,
+                              reward_scale=cfg.dynamics.reward_scale, seed=seed,
+                              future_fraction=cfg.dynamics.future_relabel_fraction if relabel else 0.0,
+                              cost_fn=relabel_cost[1] if relabel else None)
+    pool = GoalPool(cfg.dynamics.relabel_goals, relabel_cost[0], seed=pool_seed) if relabel else None
+    return relabeler, pool
 
 
 def update_goal_pool(relabeler: GoalRelabeler, storage, pool: GoalPool,
@@ -309,17 +343,8 @@ def main(cfg: DictConfig) -> dict:
     best_state: dict | None = None  # the best round's encoder and NeRF weights (representation.rounds=best)
 
     buffer_dir = out / "buffer"
-    wants_relabel = cfg.dynamics.relabel_fraction > 0 or cfg.dynamics.future_relabel_fraction > 0
-    relabel_cost = relabel_costs(cfg, env) if wants_relabel else None
-    relabel = relabel_cost is not None
-    if wants_relabel and not relabel:
-        print(f"goal relabeling off: the goals of {cfg.task.name} are regions ({cfg.task.metrics[0]}), not states "
-              "(dynamics.relabel_regions=true relabels with stored states' grains as the target set)")
-    relabeler = GoalRelabeler(cfg.dynamics.relabel_fraction if relabel else 0.0,
-                              reward_scale=cfg.dynamics.reward_scale, seed=cfg.seed + ranks.rank,
-                              future_fraction=cfg.dynamics.future_relabel_fraction if relabel else 0.0,
-                              cost_fn=relabel_cost[1] if relabel else None)
-    goal_pool = GoalPool(cfg.dynamics.relabel_goals, relabel_cost[0], seed=cfg.seed) if relabel else None
+    relabeler, goal_pool = make_relabeler(cfg, env, seed=cfg.seed + ranks.rank, pool_seed=cfg.seed,
+                                          verbose=main_rank)
     rungs_history: list[dict] = []
 
     def checkpoint():
@@ -557,15 +582,7 @@ def main(cfg: DictConfig) -> dict:
                         t0 += time.perf_counter() - t_pool
                     refreshed_for = (progress["rep_updates"], len(sequences))
                 for _ in range(n_dyn):
-                    batch = sequences.sample().reshape(-1, cfg.dynamics.sequence_length)  # this rank's share
-                    batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg.dynamics.reward_scale)
-                    batch = relabeler(batch)
-                    losses = dyn_step(batch)
-                    total = sum(v for k, v in losses.items() if k.startswith("loss_"))
-                    dyn_optim.zero_grad()
-                    total.backward()
-                    torch.nn.utils.clip_grad_norm_(world_model.parameters(), 100.0)
-                    dyn_optim.step()
+                    losses = dynamics_update(cfg, sequences, relabeler, dyn_step, dyn_optim, world_model)
                     progress["dyn_updates"] += 1
                     bar.update(1)
                     if progress["dyn_updates"] % cfg.dynamics.log_every == 0:
