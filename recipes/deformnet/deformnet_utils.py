@@ -784,8 +784,8 @@ def make_policy(cfg: DictConfig, encoder, world_model, env, *, rungs: list[dict]
     margin = float("inf") if abstain and abstain["abstained"] else resolve_stop_margin(cfg, world_model, rungs)
     policy = DeformNetMPCPolicy(encoder_module, world_model, planner, stop_margin=margin,
                                 gain_start="decoded" if cfg.dynamics.decode_initial else "encoder",
-                                # auto: the check until the evaluation chooses (evaluation.choose_stop_check); the
-                                # collection rounds do not read the gate, the diagnostics' closed loop does
+                                # auto: the check, until the evaluation chooses (choose_stop_check in evaluation.py);
+                                # the collection rounds do not read the gate, the diagnostics' closed loop does
                                 stop_check=cfg.planning.stop_check is not False)
     policy.abstain = abstain  # what planning.abstain read and decided (None without it), for the results
     return policy
