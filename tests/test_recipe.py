@@ -742,6 +742,12 @@ def test_stop_check_auto_keeps_the_check_unless_the_train_goals_end_lower_withou
                         ({True: [0.1, 0.1], False: [0.3, 0.1]}, True)):
         monkeypatch.setattr(evaluation, "evaluate_policy", fake_costs(costs))
         assert evaluation.choose_stop_check(cfg, encoder, model, env=env)["stop_check"] is kept
+    # without an env given, each option runs on an env of its own: the point-cloud fusion's generator is not reset
+    # by set_seed, so a second policy on the first one's env would see other subsets of the same frames
+    built = []
+    monkeypatch.setattr(evaluation, "make_env", lambda cfg, **kw: built.append(kw) or env)
+    evaluation.choose_stop_check(cfg, encoder, model)
+    assert built == [{"goal_split": "train", "seed": 1000}] * 2
     with pytest.raises(ValueError, match="planning.stop_check=auto chooses the check of the stop gate"):
         evaluation.choose_stop_check(_cfg(tmp_path / "unit", ["planning.stop_check=auto", "planning.stop_margin=null"]),
                                      encoder, model, env=env)

@@ -29,7 +29,10 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
     """Run ``episodes`` closed-loop episodes; episode ``i`` is seeded ``seed + i`` for every policy.
 
     The same seeds give the same goals (and lighting) to every policy compared, so rows of the results
-    table are paired. ``policy=None`` acts uniformly at random in the action space.
+    table are paired: each episode starts from the same state for every policy (checked,
+    :func:`check_same_start_states`). The observed point clouds are not drawn per episode: the fusion transform
+    (:class:`~deformnet_rl.transforms.RGBDToPointCloud`) and the planner draw from generators of their own that
+    ``set_seed`` does not reset, so an episode's subsets of its frames depend on what ran on the env before. ``policy=None`` acts uniformly at random in the action space.
 
     Returns:
         ``(episodes, trajectories)``: per episode the env's metrics after its last step (plus ``steps``,
@@ -191,10 +194,12 @@ def choose_stop_check(cfg, encoder, world_model, *, rungs: list[dict] | None = N
     lower without it.
 
     Both policies run ``evaluation.episodes`` episodes on the train goals, episode ``i`` seeded ``seed + 1000 +
-    i`` for both (the seeds the test evaluation uses, on the other split), so the choice is what ``deformnet-rl
-    evaluate evaluation.goal_split=train planning.stop_check=true|false`` on the saved model would show. Ties keep
-    the check. ``env``: the train-goal env to run on (default: a new one, ``make_env(cfg, goal_split="train",
-    seed=cfg.seed + 1000)``, as that command builds).
+    i`` for both (the seeds the test evaluation uses, on the other split), each on a new env, ``make_env(cfg,
+    goal_split="train", seed=cfg.seed + 1000)``, so the choice is what ``deformnet-rl evaluate
+    evaluation.goal_split=train planning.stop_check=true|false`` on the saved model shows. A new env each: the
+    point-cloud fusion draws its subsets from a generator of its own that ``set_seed`` does not reset, so a second
+    policy on the same env sees other subsets of the same frames (measured on Poke s0: 0.154 ×100 CD without the
+    check on a new env, 0.170 after the run with it). Ties keep the check. ``env``: one env for both (tests).
 
     Returns ``{"stop_check", "with_check", "without_check", "cost_metric", "episodes", "seed"}``: the choice and
     the two mean costs it compared.
@@ -206,13 +211,12 @@ def choose_stop_check(cfg, encoder, world_model, *, rungs: list[dict] | None = N
         raise ValueError("planning.stop_check=auto chooses the check of the stop gate, which planning.stop_margin=null "
                          "turns off; set planning.stop_margin (e.g. 0) or planning.stop_check=false")
     seed, metrics = cfg.seed + 1000, list(cfg.task.metrics)
-    if env is None:
-        env = make_env(cfg, goal_split="train", seed=seed)
     means, cost_name = {}, None
     for check in (True, False):
+        run_env = make_env(cfg, goal_split="train", seed=seed) if env is None else env
         run_cfg = OmegaConf.merge(cfg, {"planning": {"stop_check": check}})
-        policy = make_policy(run_cfg, encoder, world_model, env, rungs=rungs)
-        rows, _ = evaluate_policy(env, policy, cfg.evaluation.episodes, cfg.env.max_steps, seed=seed,
+        policy = make_policy(run_cfg, encoder, world_model, run_env, rungs=rungs)
+        rows, _ = evaluate_policy(run_env, policy, cfg.evaluation.episodes, cfg.env.max_steps, seed=seed,
                                   desc=f"stop_check=auto (train goals, check {'on' if check else 'off'})")
         costs = [cost_of(r, metrics) for r in rows]
         cost_name = costs[0][0]
