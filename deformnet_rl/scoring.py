@@ -422,8 +422,8 @@ def gate_replay(episodes: Sequence[Mapping], metrics: Sequence[str], margin: flo
     (it acts the same until it stops), so the replay is what the gated run gives, without re-running the
     simulator: exactly for the first episode; for later ones only in distribution where the planner draws from a
     generator that runs on across episodes (the recipe's: after an episode the gate cut short, the gated run's
-    planner has drawn less than the open run's). Use it to see what the gate does, not to pick a margin on the goals it is scored on. With
-    ``check`` it replays ``planning.stop_check`` too: rows also carry ``predicted_gain_check`` (the other
+    planner has drawn less than the open run's). Use it to see what the gate does, not to pick a margin on the
+    goals it is scored on. With ``check`` it replays ``planning.stop_check`` too: rows also carry ``predicted_gain_check`` (the other
     head's gain), and a decision stops when either gain is ``<=`` its margin (``margin``, 0 for the check).
 
     Returns:

@@ -142,8 +142,7 @@ def replay(episodes: list[dict], metrics: list[str], noop: list[float], seed: in
         return gate_replay(rows, metrics, 0.0, check=True)
 
     gates = {
-        "no gate": {"costs": [cost_of(ep, metrics)[1] for ep in episodes],
-                    "steps": [ep["steps"] for ep in episodes]},
+        "no gate": gate_replay(episodes, metrics, float("-inf")),
         "gate + check (the run's)": gate_replay(episodes, metrics, 0.0, check=True),
         "+ members, both heads": gated(lambda ep: [min(min(g) for g in d) for d in ep["member_gains"]]),
         "+ members, embedding distance": gated(lambda ep: [min(g[0] for g in d) for d in ep["member_gains"]]),
@@ -160,7 +159,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("checkpoint", type=Path, help="a finished recipe run's checkpoint.pt")
     parser.add_argument("--members", type=int, default=2, help="extra world models (default 2)")
-    parser.add_argument("--split", default="test", help="the goals to evaluate on: train or test (default)")
+    parser.add_argument("--split", default="test", choices=["train", "test"],
+                        help="the goals to evaluate on (default: test)")
     parser.add_argument("--episodes", type=int, default=None, help="default: the run's evaluation.episodes")
     args = parser.parse_args()
     if args.members < 1:

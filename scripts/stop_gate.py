@@ -8,9 +8,10 @@ Evaluate with the gain logged and the gate open (``planning.stop_margin=-inf``),
 It prints, for the method (default the file's first), the mean final cost over the No-op's without the
 gate and with it, the fraction of the No-op cost removed with its paired 95% bootstrap interval, the mean
 number of steps kept, and how often the sign of the predicted gain matched the true change of the cost
-(the gate's own rung: ~0.5 is a coin). A replay of the first episode equals the gated run: the policy acts the same
-until it stops. The planner's generator runs on across episodes, so later episodes are the same gated policy on
-other planner draws (a fair score of it, paired with the open run), not the gated run draw for draw. Choose a margin on train goals, then score it on test goals. ``--margin auto`` replays
+(the gate's own rung: ~0.5 is a coin). A replay of the first episode equals the gated run: the policy acts the
+same until it stops. The planner's generator runs on across episodes, so later episodes are the same gated policy
+on other planner draws (a fair score of it, paired with the open run), not the gated run draw for draw. Choose a
+margin on train goals, then score it on test goals. ``--margin auto`` replays
 ``planning.stop_margin=auto``: the model's one-step error norm, which the evaluation records under the method's
 ``"gate"`` entry.
 """

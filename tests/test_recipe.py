@@ -789,3 +789,7 @@ def test_ensemble_gate_script_trains_members_and_replays_their_gate_on_the_open_
     assert again.returncode == 0, again.stderr
     assert "member 1/1" not in again.stderr
     assert json.loads((tmp_path / "ensemble_gate" / "train.json").read_text())["gates"] == gates
+    for bad, message in ((["--members", "0"], "--members: expected a positive integer, got 0"),
+                         (["--split", "tset"], "invalid choice: 'tset'")):
+        refused = subprocess.run([*command[:3], *bad], capture_output=True, text=True, cwd=ROOT)
+        assert refused.returncode != 0 and message in refused.stderr
