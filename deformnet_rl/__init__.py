@@ -8,7 +8,8 @@ Layers (each importable on its own):
 * :mod:`deformnet_rl.modules` -- PointNet encoder, conditional NeRF, RSSM parts;
 * :mod:`deformnet_rl.objectives` -- TorchRL loss modules;
 * :mod:`deformnet_rl.world_model` -- the latent model env any TorchRL planner plans on;
-* :mod:`deformnet_rl.planners` -- iCEM with a gradient step, MPC policy.
+* :mod:`deformnet_rl.planners` -- iCEM with a gradient step, MPC policy;
+* :mod:`deformnet_rl.ensemble` -- planning on several world models at once (worst or mean return).
 
 The library never imports a simulator; the task suite lives in ``deformnet_envs``.
 """

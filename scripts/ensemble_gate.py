@@ -21,70 +21,41 @@ measures whether asking them too would stop those steps, before any of it goes i
 
 It prints each gate's mean cost over the No-op's with the removed fraction's paired 95% bootstrap interval, and
 writes the episodes and the member gains to ``<run>/ensemble_gate/<split>.json``.
+
+With ``--plan min`` (or ``mean``) the run's model and the members also *plan* together: iCEM with the run's
+settings on :class:`~deformnet_rl.ensemble.DeformNetEnsembleLatentEnv`, a candidate's return the minimum (mean)
+over the models of each one's predicted return, each model filtering the observations itself
+(:class:`~deformnet_rl.ensemble.DeformNetEnsembleMPCPolicy`). The gates replayed on those open episodes are none,
+the run's model's own (its two gains > 0) and every model's (all their gains > 0); results go to
+``<split>_plan_<min|mean>.json``:
+
+    python scripts/ensemble_gate.py <run>/checkpoint.pt --members 2 --split test --plan min
 """
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
-from tqdm.auto import tqdm
 
-from deformnet_recipes.deformnet.deformnet import dynamics_update, make_relabeler, update_goal_pool
 from deformnet_recipes.deformnet.deformnet_utils import (
     checkpoint_config,
     make_env,
-    make_losses,
+    make_planner,
     make_policy,
-    make_replay_buffer,
     make_world_model,
-    refresh_embeddings,
     trained_models,
 )
 from deformnet_recipes.deformnet.evaluation import evaluate_policy, noop_episodes
+from deformnet_recipes.deformnet.members import train_on_run_buffer
 from deformnet_rl.checkpoint import load_checkpoint
+from deformnet_rl.ensemble import DeformNetEnsembleMPCPolicy
 from deformnet_rl.planners import DeformNetMPCPolicy
 from deformnet_rl.scoring import cost_of, cost_reduction, gate_replay
-
-
-def train_members(cfg, state, run_dir: Path, encoder, renderer, env, members: int, updates: int) -> list:
-    """``members`` fresh world models trained on a scratch copy of the run's buffer (see the module docstring)."""
-    scratch = Path(tempfile.mkdtemp(prefix="ensemble_gate."))
-    try:
-        shutil.copytree(run_dir / "buffer", scratch / "buffer")
-        sequences, _ = make_replay_buffer(cfg, scratch)
-        sequences.loads(scratch / "buffer")
-        if len(sequences) != state["buffer_len"]:
-            raise SystemExit(f"{run_dir / 'buffer'}: holds {len(sequences)} transitions, the checkpoint "
-                             f"{state['buffer_len']}: the run did not end cleanly; resume it first")
-        kept = {k: v.clone() for k, v in encoder.state_dict().items()}
-        refresh_embeddings(sequences, encoder)  # refits the standardisation on the same clouds: unchanged
-        for key, value in encoder.state_dict().items():
-            if not torch.allclose(value, kept[key], atol=1e-5):
-                raise SystemExit(f"re-encoding the buffer changed the encoder's {key!r}: the buffer is not the "
-                                 "one the run's model last trained on")
-        models = []
-        for k in range(members):
-            torch.manual_seed(cfg.seed + 1 + k)
-            relabeler, pool = make_relabeler(cfg, env, seed=cfg.seed + 1 + k, pool_seed=cfg.seed + 1 + k,
-                                             verbose=k == 0)
-            if relabeler.fraction > 0:  # as the recipe does
-                update_goal_pool(relabeler, sequences.storage, pool)
-            model = make_world_model(cfg, encoder, env).train()
-            _, loss = make_losses(cfg, encoder, renderer, model)
-            optim = torch.optim.Adam(model.parameters(), lr=cfg.dynamics.lr)
-            for _ in tqdm(range(updates), desc=f"member {k + 1}/{members}", unit="update"):
-                dynamics_update(cfg, sequences, relabeler, loss, optim, model)
-            models.append(model.eval())
-        return models
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)
 
 
 class MemberGains:
@@ -134,6 +105,41 @@ class MemberGains:
         return tuple(gains)
 
 
+class RecordMemberGains:
+    """An ensemble policy whose ``member_gains`` are recorded per decision, in :class:`MemberGains`'s format."""
+
+    def __init__(self, policy: DeformNetEnsembleMPCPolicy):
+        self.policy = policy
+        self.records: list[list[tuple[float, float]]] = []
+
+    def make_tensordict_primer(self):
+        return self.policy.make_tensordict_primer()
+
+    def __call__(self, td):
+        td = self.policy(td)
+        self.records.append([tuple(float(g) for g in model) for model in td["member_gains"].reshape(-1, 2)])
+        return td
+
+
+def replay_plan(episodes: list[dict], metrics: list[str], noop: list[float], seed: int) -> dict:
+    """The gates on ensemble-planned episodes: none, the run's model's (model 0), every model's."""
+    def gated(models):  # models' two gains all > 0, as the gate's margin 0 + check
+        rows = [{**ep, "predicted_gain": [min(g[0] for g in d[models]) for d in ep["member_gains"]],
+                 "predicted_gain_check": [min(g[1] for g in d[models]) for d in ep["member_gains"]]}
+                for ep in episodes]
+        return gate_replay(rows, metrics, 0.0, check=True)
+
+    gates = {"no gate": gate_replay(episodes, metrics, float("-inf")),
+             "the run's model's gate": gated(slice(0, 1)),
+             "every model's gate": gated(slice(None))}
+    return {name: _scored(g, noop, seed) for name, g in gates.items()}
+
+
+def _scored(gate: dict, noop: list[float], seed: int) -> dict:
+    return {"costs": gate["costs"], "steps": gate["steps"], "ratio": float(np.mean(gate["costs"]) / np.mean(noop)),
+            "reduction": cost_reduction(gate["costs"], noop, seed=seed)}
+
+
 def replay(episodes: list[dict], metrics: list[str], noop: list[float], seed: int) -> dict:
     """Each gate's final costs, replayed, with the removed fraction of the No-op cost."""
     def gated(extra):  # the run's gate, and its check also stopping where ``extra`` (per decision) is <= 0
@@ -147,12 +153,7 @@ def replay(episodes: list[dict], metrics: list[str], noop: list[float], seed: in
         "+ members, both heads": gated(lambda ep: [min(min(g) for g in d) for d in ep["member_gains"]]),
         "+ members, embedding distance": gated(lambda ep: [min(g[0] for g in d) for d in ep["member_gains"]]),
     }
-    out = {}
-    for name, g in gates.items():
-        r = cost_reduction(g["costs"], noop, seed=seed)
-        out[name] = {"costs": g["costs"], "steps": g["steps"], "ratio": float(np.mean(g["costs"]) / np.mean(noop)),
-                     "reduction": r}
-    return out
+    return {name: _scored(g, noop, seed) for name, g in gates.items()}
 
 
 def main() -> None:
@@ -162,6 +163,8 @@ def main() -> None:
     parser.add_argument("--split", default="test", choices=["train", "test"],
                         help="the goals to evaluate on (default: test)")
     parser.add_argument("--episodes", type=int, default=None, help="default: the run's evaluation.episodes")
+    parser.add_argument("--plan", default=None, choices=["min", "mean"],
+                        help="plan on the run's model and the members together, their returns reduced so")
     args = parser.parse_args()
     if args.members < 1:
         raise SystemExit(f"--members: expected a positive integer, got {args.members}")
@@ -184,11 +187,17 @@ def main() -> None:
             model.load_state_dict(weights)
             members.append(model.eval())
     if len(members) < args.members:
-        members = train_members(cfg, state, run_dir, encoder, renderer, env, args.members,
-                                state["progress"]["dyn_updates"])
+        members = train_on_run_buffer(cfg, state, run_dir, encoder, renderer, env,
+                                      [cfg.seed + 1 + k for k in range(args.members)])
         torch.save([m.state_dict() for m in members], saved)
         encoder.eval()
-    policy = MemberGains(make_policy(cfg, encoder, world_model, env, rungs=state.get("diagnostics")), members)
+    if args.plan:
+        planner = make_planner(cfg, [world_model, *members], env.action_spec, reduce=args.plan)
+        policy = RecordMemberGains(DeformNetEnsembleMPCPolicy(
+            encoder.as_tensordict_module(), planner, stop_margin=float("-inf"), stop_check=True,
+            gain_start="decoded" if cfg.dynamics.decode_initial else "encoder"))
+    else:
+        policy = MemberGains(make_policy(cfg, encoder, world_model, env, rungs=state.get("diagnostics")), members)
     episodes = args.episodes or cfg.evaluation.episodes
     seed = cfg.seed + 1000
     rows, _ = evaluate_policy(env, policy, episodes, cfg.env.max_steps, seed=seed, desc=f"evaluate ({args.split})")
@@ -200,17 +209,20 @@ def main() -> None:
         row["member_gains"] = [next(decisions) for _ in row["predicted_gain"]]
     metrics = list(cfg.task.metrics)
     noop = [cost_of(ep, metrics)[1] for ep in noop_episodes(rows)]
-    gates = replay(rows, metrics, noop, cfg.seed)
+    gates = (replay_plan if args.plan else replay)(rows, metrics, noop, cfg.seed)
     cost_name = cost_of(rows[0], metrics)[0]
-    print(f"\n{cfg.task.name}, {args.split} goals, {episodes} episodes (seed {seed} + i), {len(members)} members; "
+    planned = f"planned on the run's model and the members ({args.plan})" if args.plan else "the run's plans"
+    print(f"\n{cfg.task.name}, {args.split} goals, {episodes} episodes (seed {seed} + i), {len(members)} members, "
+          f"{planned}; "
           f"No-op {cost_name} {np.mean(noop):.4g}")
     print("| gate | cost / No-op | removed [95%] | steps kept |\n|---|---|---|---|")
     for name, g in gates.items():
         r = g["reduction"]
         print(f"| {name} | {g['ratio']:.2f} | {r['mean']:+.2f} [{r['low']:+.2f}, {r['high']:+.2f}] | "
               f"{np.mean(g['steps']):.1f} |")
-    path = out / f"{args.split}.json"
-    path.write_text(json.dumps({"episodes": rows, "noop": noop, "gates": gates, "members": len(members)}, indent=1))
+    path = out / (f"{args.split}_plan_{args.plan}.json" if args.plan else f"{args.split}.json")
+    path.write_text(json.dumps({"episodes": rows, "noop": noop, "gates": gates, "members": len(members),
+                                "plan": args.plan}, indent=1))
     print(f"results: {path}")
 
 

@@ -568,6 +568,25 @@ def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dyn
         d = payload[split]
         assert -1 <= d["reward_gain_spearman_low"] <= d["reward_gain_spearman_high"] <= 1
         assert d["pairs"] > 0 and d["goals"]
+    # --dynamics ensemble: NeRF-dy's MLP ensemble trained on the run's embeddings and measured beside the run's model,
+    # whose figures do not change; the trained ensemble is saved and reused
+    command = [sys.executable, str(ranker), str(tmp_path / "checkpoint.pt"), "--heldout", str(four), "--samples", "0",
+               "--dynamics", "ensemble", "--json", str(tmp_path / "imagined_ensemble.json")]
+    for attempt in range(2):
+        done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-2000:]
+        assert ("model 1/1 (ensemble)" in done.stderr) == (attempt == 0)
+        assert "NeRF-dy's MLP ensemble on the run's embeddings: open-loop error / copying" in done.stdout
+        both = json.loads((tmp_path / "imagined_ensemble.json").read_text())
+        for split in ("train", "test"):
+            assert both[split]["distance_gain_spearman"] == payload[split]["distance_gain_spearman"]
+            assert -1 <= both["ensemble"][split]["distance_gain_spearman"] <= 1
+        assert both["ensemble"]["dynamics"]["rssm_over_copy"] > 0
+        assert "rssm_error_k0" in both["dynamics"] and "rssm_error_k0" not in both["ensemble"]["dynamics"]
+        if attempt == 0:
+            trained = both["ensemble"]
+        assert both["ensemble"] == trained
+    assert (tmp_path / "imagined_ranking" / "ensemble.pt").is_file()
     # the recipe's own 2 held-out trajectories: the figures, and why there is no interval
     small = subprocess.run([sys.executable, str(ranker), str(tmp_path / "checkpoint.pt")], capture_output=True,
                            text=True, timeout=120)
@@ -769,7 +788,7 @@ def test_ensemble_gate_script_trains_members_and_replays_their_gate_on_the_open_
                "--split", "train"]
     first = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
     assert first.returncode == 0, first.stderr
-    assert "member 1/1" in first.stderr and "| + members, both heads |" in first.stdout
+    assert "model 1/1 (rssm)" in first.stderr and "| + members, both heads |" in first.stdout
     assert {p: p.stat().st_mtime_ns for p in storage.rglob("*") if p.is_file()} == before
     out = json.loads((tmp_path / "ensemble_gate" / "train.json").read_text())
     episodes, gates = out["episodes"], out["gates"]
@@ -787,9 +806,28 @@ def test_ensemble_gate_script_trains_members_and_replays_their_gate_on_the_open_
     assert all(s == 3 for s in gates["no gate"]["steps"])
     again = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)  # the saved members are reused
     assert again.returncode == 0, again.stderr
-    assert "member 1/1" not in again.stderr
+    assert "model 1/1" not in again.stderr
     assert json.loads((tmp_path / "ensemble_gate" / "train.json").read_text())["gates"] == gates
+    # --plan min: the run's model and the member plan together; each decision logs both models' two gains, the
+    # policy's gate gains are their minimum, and asking every model stops no later than the run's model alone
+    planned = subprocess.run([*command, "--plan", "min"], capture_output=True, text=True, cwd=ROOT)
+    assert planned.returncode == 0, planned.stderr
+    assert "model 1/1" not in planned.stderr and "planned on the run's model and the members (min)" in planned.stdout
+    out = json.loads((tmp_path / "ensemble_gate" / "train_plan_min.json").read_text())
+    assert out["plan"] == "min" and out["noop"] == json.loads((tmp_path / "ensemble_gate" / "train.json")
+                                                              .read_text())["noop"]
+    for ep in out["episodes"]:
+        for gain, check, models in zip(ep["predicted_gain"], ep["predicted_gain_check"], ep["member_gains"],
+                                       strict=True):
+            assert len(models) == 2
+            assert gain == pytest.approx(min(m[0] for m in models)) and check == pytest.approx(min(m[1] for m in models))
+    g = out["gates"]
+    assert g["every model's gate"]["costs"] == gate_replay(out["episodes"], ["chamfer_distance"], 0.0,
+                                                           check=True)["costs"]
+    assert all(a <= b for a, b in zip(g["every model's gate"]["steps"], g["the run's model's gate"]["steps"],
+                                      strict=True))
+    assert all(s == 3 for s in g["no gate"]["steps"])
     for bad, message in ((["--members", "0"], "--members: expected a positive integer, got 0"),
-                         (["--split", "tset"], "invalid choice: 'tset'")):
+                         (["--split", "tset"], "invalid choice: 'tset'"), (["--plan", "max"], "invalid choice: 'max'")):
         refused = subprocess.run([*command[:3], *bad], capture_output=True, text=True, cwd=ROOT)
         assert refused.returncode != 0 and message in refused.stderr

@@ -214,11 +214,11 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
         Use it with :class:`~torchrl.envs.InitTracker`, e.g.
         ``TransformedEnv(env, Compose(InitTracker(), policy.make_tensordict_primer()))``.
         """
-        wm = self.world_model
+        state_dim, belief_dim = self._latent_sizes()
         return TensorDictPrimer(
             Composite(
-                state=Unbounded((wm.state_dim,)),
-                belief=Unbounded((wm.belief_dim,)),
+                state=Unbounded((state_dim,)),
+                belief=Unbounded((belief_dim,)),
                 previous_action=Unbounded(tuple(self.planner.action_spec.shape)),
             ),
             default_value=0.0,
@@ -244,7 +244,8 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
             is_init = tensordict.get("is_init", None)
             if previous is None:
                 zeros = embedding.new_zeros
-                latent = {"state": zeros(*shape, wm.state_dim), "belief": zeros(*shape, wm.belief_dim),
+                state_dim, belief_dim = self._latent_sizes()
+                latent = {"state": zeros(*shape, state_dim), "belief": zeros(*shape, belief_dim),
                           "previous_action": zeros(*shape, *action_shape)}
                 is_init = torch.ones(*shape, 1, dtype=torch.bool, device=embedding.device)
             else:
@@ -256,13 +257,10 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
                 if absent:
                     raise ValueError(f"DeformNetMPCPolicy: the latent is incomplete, missing {absent}; append "
                                      "policy.make_tensordict_primer() to the environment")
-            estimate = self.state_estimator(
-                TensorDict({**latent, "embedding": embedding, "is_init": is_init}, shape, device=embedding.device)
-            )
-        state, belief = estimate.get("state"), estimate.get("belief")
+            state, belief = self._estimate(latent, embedding, is_init, shape)
         # is_init travels with the latent: planners with a warm start (ICEMPlanner) drop it at episode starts.
-        plan_from = TensorDict({"state": state, "belief": belief, "goal_embedding": goal, "is_init": is_init},
-                               shape, device=embedding.device)
+        plan_from = TensorDict({"state": state, "belief": belief, "goal_embedding": goal, "is_init": is_init,
+                                **self._planning_extras(shape, embedding)}, shape, device=embedding.device)
         action = self.planner(plan_from).get(self.planner.out_keys[0]).detach()
         tensordict.set(self.embedding_key, embedding)
         tensordict.set(self.goal_embedding_key, goal)
@@ -277,13 +275,33 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
             tensordict.set("predicted_gain", gain)
             stop = gain <= self.stop_margin
             if self.stop_check:
-                other = "sum" if self.planner.env.objective == "embedding_distance" else "embedding_distance"
-                check = self.predicted_gain(state, belief, goal, action, embedding, is_init, objective=other)
+                check = self.predicted_gain(state, belief, goal, action, embedding, is_init,
+                                            objective=self.check_objective)
                 tensordict.set("predicted_gain_check", check)
                 if self.stop_margin != float("-inf"):  # -inf: both gains logged, never stops
                     stop = stop | (check <= 0)
             tensordict.set("stop", stop)
         return tensordict
+
+    @property
+    def check_objective(self) -> str:
+        """The other head's objective, which ``stop_check`` asks (item 7)."""
+        return "sum" if self.planner.env.objective == "embedding_distance" else "embedding_distance"
+
+    def _latent_sizes(self) -> tuple[int, int]:
+        """Sizes of the carried ``state`` and ``belief``."""
+        return self.world_model.state_dim, self.world_model.belief_dim
+
+    def _estimate(self, latent: dict, embedding: torch.Tensor, is_init: torch.Tensor, shape: torch.Size
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The posterior ``(state, belief)`` after the observation embedded as ``embedding``."""
+        estimate = self.state_estimator(
+            TensorDict({**latent, "embedding": embedding, "is_init": is_init}, shape, device=embedding.device))
+        return estimate.get("state"), estimate.get("belief")
+
+    def _planning_extras(self, shape: torch.Size, embedding: torch.Tensor) -> dict:
+        """Entries besides the latent, the goal and ``is_init`` that the planner's env reads (none here)."""
+        return {}
 
     @torch.no_grad()
     def predicted_gain(self, state: torch.Tensor, belief: torch.Tensor, goal: torch.Tensor,
@@ -292,20 +310,29 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
         """``(*batch, 1)``: how much closer to ``goal`` the model predicts ``action`` brings the posterior
         ``(state, belief)`` of the observation embedded as ``embedding`` (``is_init`` ``(*batch, 1)``: an
         episode start), under ``objective`` (default: the planner env's; see the class docstring)."""
-        wm = self.world_model
         objective = self.planner.env.objective if objective is None else objective
-        p = self.gain_particles
+        return predicted_gain(self.world_model, state, belief, goal, action, embedding, is_init, objective=objective,
+                              particles=self.gain_particles, gain_start=self.gain_start)
 
-        def repeat(x: torch.Tensor) -> torch.Tensor:
-            return x.unsqueeze(0).expand(p, *x.shape)
 
-        next_state, next_belief = wm.transition(repeat(state), repeat(belief), repeat(action))
-        if objective == "embedding_distance":
-            decoded = wm.embedding_predictor(belief, state)
-            if self.gain_start == "encoder":
-                decoded = torch.where(is_init, embedding, decoded)
-            now = (decoded - goal).norm(dim=-1, keepdim=True)
-            after = (wm.embedding_predictor(next_belief, next_state).mean(0) - goal).norm(dim=-1, keepdim=True)
-            return now - after
-        now = wm.reward_predictor(belief, state, goal)
-        return wm.reward_predictor(next_belief, next_state, repeat(goal)).mean(0) - now
+@torch.no_grad()
+def predicted_gain(world_model: DeformNetWorldModel, state: torch.Tensor, belief: torch.Tensor, goal: torch.Tensor,
+                   action: torch.Tensor, embedding: torch.Tensor, is_init: torch.Tensor, *, objective: str,
+                   particles: int, gain_start: str) -> torch.Tensor:
+    """``(*batch, 1)``: the gain :class:`DeformNetMPCPolicy` writes (its docstring), for one model."""
+    wm = world_model
+    p = particles
+
+    def repeat(x: torch.Tensor) -> torch.Tensor:
+        return x.unsqueeze(0).expand(p, *x.shape)
+
+    next_state, next_belief = wm.transition(repeat(state), repeat(belief), repeat(action))
+    if objective == "embedding_distance":
+        decoded = wm.embedding_predictor(belief, state)
+        if gain_start == "encoder":
+            decoded = torch.where(is_init, embedding, decoded)
+        now = (decoded - goal).norm(dim=-1, keepdim=True)
+        after = (wm.embedding_predictor(next_belief, next_state).mean(0) - goal).norm(dim=-1, keepdim=True)
+        return now - after
+    now = wm.reward_predictor(belief, state, goal)
+    return wm.reward_predictor(next_belief, next_state, repeat(goal)).mean(0) - now

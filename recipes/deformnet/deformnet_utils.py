@@ -23,6 +23,7 @@ from torchrl.envs.gym_like import BaseInfoDictReader
 from torchrl.modules import CEMPlanner, MPPIPlanner
 
 from deformnet_rl.diagnostics import one_step_error_norm
+from deformnet_rl.ensemble import DeformNetEnsembleLatentEnv
 from deformnet_rl.latent_dynamics import (
     LatentDynamicsEnsemble,
     LatentDynamicsEnv,
@@ -486,10 +487,16 @@ def make_losses(cfg: DictConfig, encoder, renderer, world_model) -> tuple[NeRFLo
 
 
 # ------------------------------------------------------------------------------------------- planning
-def make_planner(cfg: DictConfig, world_model: DeformNetWorldModel | LatentDynamicsEnsemble, action_spec):
-    """The configured planner over the latent env of ``world_model``; ``None`` for ``planner=random``."""
+def make_planner(cfg: DictConfig, world_model: DeformNetWorldModel | LatentDynamicsEnsemble | list, action_spec, *,
+                 reduce: str = "min"):
+    """The configured planner over the latent env of ``world_model``; ``None`` for ``planner=random``. A list of
+    DeformNet world models plans on all of them (:class:`~deformnet_rl.ensemble.DeformNetEnsembleLatentEnv`, their
+    returns reduced by ``reduce``)."""
     p = cfg.planning
-    if isinstance(world_model, LatentDynamicsEnsemble):
+    if isinstance(world_model, list):
+        latent_env = DeformNetEnsembleLatentEnv(world_model, action_spec.clone(), device=cfg.device,
+                                                objective=p.objective, reduce=reduce)
+    elif isinstance(world_model, LatentDynamicsEnsemble):
         latent_env = LatentDynamicsEnv(world_model, action_spec.clone(), device=cfg.device, objective=p.objective)
     else:
         latent_env = DeformNetLatentEnv(world_model, action_spec.clone(), device=cfg.device, objective=p.objective)
