@@ -26,7 +26,7 @@ from torchrl.modules.planners import MPCPlannerBase
 
 from deformnet_rl._validation import check_finite
 from deformnet_rl.planners.mpc import DeformNetMPCPolicy, predicted_gain
-from deformnet_rl.world_model import DeformNetLatentEnv, DeformNetWorldModel
+from deformnet_rl.world_model import DeformNetLatentEnv, DeformNetWorldModel, needs_generic_rollout
 
 __all__ = ["DeformNetEnsembleLatentEnv", "DeformNetEnsembleMPCPolicy"]
 
@@ -183,10 +183,7 @@ class DeformNetEnsembleLatentEnv(ModelBasedEnvBase):
                 break_when_all_done: bool | None = None, **kwargs) -> TensorDictBase:
         """As :meth:`DeformNetLatentEnv.rollout`: a loop on tensors when given a policy and a starting tensordict
         and no other option, TorchRL's generic rollout otherwise."""
-        generic = (policy is None or tensordict is None or callback is not None
-                   or any(value not in (None, False) for key, value in kwargs.items()
-                          if key not in ("return_contiguous", "trust_policy")))
-        if generic:
+        if needs_generic_rollout(policy, tensordict, callback, kwargs):
             return super().rollout(max_steps, policy, callback, auto_reset=auto_reset, tensordict=tensordict,
                                    break_when_any_done=break_when_any_done,
                                    break_when_all_done=break_when_all_done, **kwargs)

@@ -389,6 +389,14 @@ def _latent(tensordict: TensorDictBase, model: DeformNetWorldModel, where: str):
     return values
 
 
+def needs_generic_rollout(policy, tensordict, callback, kwargs: dict) -> bool:
+    """Whether a latent env's ``rollout`` call needs TorchRL's generic loop: the tensor loop covers a policy and a
+    starting tensordict with no callback and no option but ``return_contiguous`` / ``trust_policy``."""
+    return (policy is None or tensordict is None or callback is not None
+            or any(value not in (None, False) for key, value in kwargs.items()
+                   if key not in ("return_contiguous", "trust_policy")))
+
+
 def check_action_spec(action_spec, action_dim: int) -> None:
     """A latent env's action spec must be a TensorSpec of shape ``(action_dim,)`` (the model's action size)."""
     if not isinstance(action_spec, TensorSpec):
@@ -572,10 +580,7 @@ class DeformNetLatentEnv(ModelBasedEnvBase):
             ``terminated``; the last dim is named ``"time"``. Lazily stacked unless
             ``return_contiguous=True``, like TorchRL's default.
         """
-        generic = (not self.fast_rollout or policy is None or tensordict is None or callback is not None
-                   or any(value not in (None, False) for key, value in kwargs.items()
-                          if key not in ("return_contiguous", "trust_policy")))
-        if generic:
+        if not self.fast_rollout or needs_generic_rollout(policy, tensordict, callback, kwargs):
             return super().rollout(max_steps, policy, callback, auto_reset=auto_reset, tensordict=tensordict,
                                    break_when_any_done=break_when_any_done,
                                    break_when_all_done=break_when_all_done, **kwargs)

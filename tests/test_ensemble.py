@@ -3,6 +3,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
+from test_mpc_policy import PointCloudPushEnv, _one_thread  # noqa: F401  (_one_thread: autouse, one torch thread)
 from torchrl.collectors import Collector
 from torchrl.data import Bounded
 from torchrl.envs import Compose, InitTracker, TransformedEnv
@@ -14,14 +15,6 @@ from deformnet_rl.world_model import DeformNetLatentEnv, DeformNetWorldModel
 
 E, A = 6, 2
 SPEC = Bounded(-1.0, 1.0, shape=(A,))
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _models(k, **kw):
@@ -198,8 +191,6 @@ def test_ensemble_policy_filters_each_model_and_gates_on_the_worst_gain_in_a_col
     # each slice is its own model's posterior of the same observation (one-hot categoricals: 4 ones per model)
     for k in range(3):
         assert float(out["state"][k * s:(k + 1) * s].sum()) == pytest.approx(4.0)
-
-    from test_mpc_policy import PointCloudPushEnv  # the toy env the one-model policy's collector tests use
 
     real = TransformedEnv(PointCloudPushEnv(), Compose(InitTracker(), policy.make_tensordict_primer()))
     real.set_seed(0)
