@@ -319,6 +319,14 @@ class LatentMPCPolicy(TensorDictModuleBase):
     ``MPCPlannerBase`` over a :class:`LatentDynamicsEnv`. Writes ``embedding``, ``goal_embedding`` and
     ``action``.
 
+    The stop gate is :class:`~deformnet_rl.planners.DeformNetMPCPolicy`'s, on this model: with ``stop_margin`` it
+    writes ``predicted_gain`` ``(*batch, 1)``, the chosen action's predicted gain under the planner env's objective
+    (embedding distance: ``|e_t - g| - |f(e_t, a) - g|`` with ``f`` the ensemble's mean next embedding; ``"sum"``
+    and ``"terminal"``: ``r(f(e_t, a), g) - r(e_t, g)`` of the reward head), and ``stop = predicted_gain <=
+    stop_margin`` (``-inf`` logs the gain and never stops); with ``stop_check`` also ``predicted_gain_check``, the
+    other head's gain, and ``stop`` when either is ``<=`` its margin (0 for the check). The model is deterministic,
+    so the gain is one evaluation, with no prior samples to average.
+
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -337,19 +345,43 @@ class LatentMPCPolicy(TensorDictModuleBase):
 
     def __init__(self, encoder: TensorDictModuleBase, planner: MPCPlannerBase, *,
                  embedding_key: NestedKey = "embedding", goal_embedding_key: NestedKey = "goal_embedding",
-                 action_key: NestedKey = "action"):
+                 action_key: NestedKey = "action", stop_margin: float | None = None, stop_check: bool = False):
         super().__init__()
         if not isinstance(encoder, TensorDictModuleBase):
             raise TypeError(f"encoder: expected a TensorDictModuleBase, got {type(encoder).__name__}")
         if not isinstance(planner, MPCPlannerBase) or not isinstance(planner.env, LatentDynamicsEnv):
             raise TypeError("planner: expected a torchrl MPCPlannerBase over a LatentDynamicsEnv, got "
                             f"{type(planner).__name__} over {type(getattr(planner, 'env', None)).__name__}")
+        if stop_margin is not None and (not isinstance(stop_margin, (int, float)) or stop_margin != stop_margin):
+            raise ValueError(f"stop_margin: expected a float or None, got {stop_margin!r}")
+        if not isinstance(stop_check, bool):
+            raise ValueError(f"stop_check: expected a bool, got {stop_check!r}")
+        if stop_check and stop_margin is None:
+            raise ValueError("stop_check=True: the check is part of the stop gate; set stop_margin too")
         self.encoder, self.planner = encoder, planner
+        self.stop_margin = None if stop_margin is None else float(stop_margin)
+        self.stop_check = stop_check
         self.embedding_key, self.goal_embedding_key, self.action_key = embedding_key, goal_embedding_key, action_key
         keys = list(encoder.in_keys)
         self.goal_keys = {key: _goal_key(key) for key in keys}
         self.in_keys = [*keys, *self.goal_keys.values(), "is_init"]
         self.out_keys = [embedding_key, goal_embedding_key, action_key]
+        if self.stop_margin is not None:
+            self.out_keys += ["predicted_gain", "stop"]
+        if stop_check:
+            self.out_keys += ["predicted_gain_check"]
+
+    @torch.no_grad()
+    def predicted_gain(self, embedding: torch.Tensor, goal: torch.Tensor, action: torch.Tensor, *,
+                       objective: str | None = None) -> torch.Tensor:
+        """``(*batch, 1)``: how much closer to ``goal`` the model predicts ``action`` brings ``embedding``, under
+        ``objective`` (default: the planner env's; see the class docstring)."""
+        model = self.planner.env.world_model
+        objective = self.planner.env.objective if objective is None else objective
+        after = model(embedding, action)
+        if objective == "embedding_distance":
+            return (embedding - goal).norm(dim=-1, keepdim=True) - (after - goal).norm(dim=-1, keepdim=True)
+        return model.reward(after, goal) - model.reward(embedding, goal)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         with torch.no_grad():
@@ -364,4 +396,15 @@ class LatentMPCPolicy(TensorDictModuleBase):
         tensordict.set(self.embedding_key, embedding)
         tensordict.set(self.goal_embedding_key, goal)
         tensordict.set(self.action_key, action)
+        if self.stop_margin is not None:
+            gain = self.predicted_gain(embedding, goal, action)
+            tensordict.set("predicted_gain", gain)
+            stop = gain <= self.stop_margin
+            if self.stop_check:
+                other = "sum" if self.planner.env.objective == "embedding_distance" else "embedding_distance"
+                check = self.predicted_gain(embedding, goal, action, objective=other)
+                tensordict.set("predicted_gain_check", check)
+                if self.stop_margin != float("-inf"):  # -inf: both gains logged, never stops
+                    stop = stop | (check <= 0)
+            tensordict.set("stop", stop)
         return tensordict

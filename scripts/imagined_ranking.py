@@ -28,34 +28,16 @@ import json
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
 from deformnet_recipes.deformnet.deformnet_utils import (
     checkpoint_config,
     make_env,
-    make_world_model,
     trained_models,
 )
-from deformnet_recipes.deformnet.members import train_on_run_buffer
+from deformnet_recipes.deformnet.members import nerf_dy_model
 from deformnet_recipes.deformnet.rungs import goal_set, heldout_states, start_costs, true_costs
 from deformnet_rl.checkpoint import load_checkpoint
 from deformnet_rl.diagnostics import dynamics_diagnostics, imagined_diagnostics
-
-
-def ensemble_model(cfg, state, checkpoint: Path, encoder, renderer, env):
-    """NeRF-dy's MLP ensemble on the run's embeddings (see the module docstring): loaded, or trained and saved."""
-    cfg = OmegaConf.merge(cfg, {"dynamics": {"model": "ensemble"}})
-    saved = checkpoint.parent / "imagined_ranking" / "ensemble.pt"
-    if saved.exists():
-        model = make_world_model(cfg, encoder, env)
-        model.load_state_dict(torch.load(saved, weights_only=True))
-        return model.eval()
-    with torch.enable_grad():
-        (model,) = train_on_run_buffer(cfg, state, checkpoint.parent, encoder, renderer, env, [cfg.seed + 1])
-    saved.parent.mkdir(exist_ok=True)
-    torch.save(model.state_dict(), saved)
-    encoder.eval()
-    return model
 
 
 @torch.no_grad()
@@ -69,7 +51,7 @@ def measure(checkpoint: Path, heldout_path: Path, samples: int, seed: int, dynam
     encoder, renderer, world_model = trained_models(cfg, state, env)
     models = {"run": world_model}
     if dynamics == "ensemble":
-        models["ensemble"] = ensemble_model(cfg, state, checkpoint, encoder, renderer, env)
+        models["ensemble"] = nerf_dy_model(cfg, state, checkpoint, encoder, renderer, env)
     for model in models.values():
         model.cpu()
     encoder.cpu()

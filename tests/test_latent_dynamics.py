@@ -223,3 +223,37 @@ def test_mpc_policy_encodes_observation_and_goal_and_plans():
         policy(TensorDict(goal_observation=torch.zeros(E)))
     with pytest.raises(TypeError, match="LatentDynamicsEnv"):
         LatentMPCPolicy(encoder, object())
+
+
+def test_mpc_policy_stop_gate_writes_the_models_gains_and_stops_when_either_head_expects_none():
+    """The gate of DeformNetMPCPolicy on the deterministic model: the embedding distance's gain is the distance
+    to the goal now minus after the ensemble's step, the check's the reward head's change; ``stop`` when either
+    is <= its margin; ``-inf`` logs both and never stops."""
+    from tensordict.nn import TensorDictModule
+
+    model = _trained_on_linear_system()
+    env = LatentDynamicsEnv(model, Bounded(-1.0, 1.0, shape=(A,)))
+    encoder = TensorDictModule(lambda x: x, in_keys=["observation"], out_keys=["embedding"])
+    target = torch.tensor([-0.5, 0.3])
+    obs = lambda: TensorDict(observation=torch.zeros(E), goal_observation=0.5 * target.repeat(E // A))  # noqa: E731
+    gated = LatentMPCPolicy(encoder, ICEMPlanner(env, 1, 8, 128, 12, seed=0), stop_margin=0.0, stop_check=True)
+    out = gated(obs())
+    after = model(out["embedding"], out["action"])
+    goal = out["goal_embedding"]
+    expected = (out["embedding"] - goal).norm(dim=-1, keepdim=True) - (after - goal).norm(dim=-1, keepdim=True)
+    torch.testing.assert_close(out["predicted_gain"], expected)
+    torch.testing.assert_close(out["predicted_gain_check"], model.reward(after, goal) - model.reward(out["embedding"], goal))
+    assert float(out["predicted_gain"]) > 0 and not bool(out["stop"])  # the planned step heads to the goal
+    # a margin above the gain stops; the check alone stops when the reward head expects no gain
+    high = LatentMPCPolicy(encoder, ICEMPlanner(env, 1, 8, 128, 12, seed=0), stop_margin=float(expected) + 1.0)
+    assert bool(high(obs())["stop"]) and "predicted_gain_check" not in high(obs()).keys()
+    opened = LatentMPCPolicy(encoder, ICEMPlanner(env, 1, 8, 128, 12, seed=0), stop_margin=float("-inf"),
+                             stop_check=True)
+    assert not bool(opened(obs())["stop"])
+    torch.testing.assert_close(opened(obs())["predicted_gain"], out["predicted_gain"])
+    assert bool((out["stop"]) == ((out["predicted_gain"] <= 0) | (out["predicted_gain_check"] <= 0)))
+    assert "stop" not in LatentMPCPolicy(encoder, ICEMPlanner(env, 1, 8, 128, 12, seed=0))(obs()).keys()
+    with pytest.raises(ValueError, match="stop_check=True: the check is part of the stop gate"):
+        LatentMPCPolicy(encoder, ICEMPlanner(env, 1, 8, 128, 12, seed=0), stop_check=True)
+    with pytest.raises(ValueError, match="stop_margin: expected a float"):
+        LatentMPCPolicy(encoder, ICEMPlanner(env, 1, 8, 128, 12, seed=0), stop_margin=float("nan"))

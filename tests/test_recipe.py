@@ -451,19 +451,24 @@ def test_evaluation_ends_an_episode_where_the_policy_stops_and_keeps_the_random_
     assert random_row["chamfer_distance"] == float(td[-1]["next", "chamfer_distance"])
 
 
-def test_the_stop_gate_with_the_ensemble_model_is_a_clear_error(tmp_path):
+def test_the_stop_gate_with_the_ensemble_model_gates_its_policy(tmp_path):
     from deformnet_recipes.deformnet.deformnet_utils import (
         make_env,
         make_policy,
         make_representation,
         make_world_model,
     )
+    from deformnet_rl.latent_dynamics import LatentMPCPolicy
 
-    cfg = _cfg(tmp_path, ["dynamics.model=ensemble", "planning.stop_margin=0.0"])
-    env = make_env(cfg)
-    encoder, _ = make_representation(cfg, env)
-    with pytest.raises(ValueError, match=r"planning.stop_margin=0.0: the stop gate reads the RSSM's posterior.*"
-                                         r"add planning.stop_margin=null"):
+    for overrides, margin, check in ((["planning.stop_margin=0.0", "planning.stop_check=true"], 0.0, True),
+                                     (["planning.stop_margin=null", "planning.stop_check=false"], None, False)):
+        cfg = _cfg(tmp_path, ["dynamics.model=ensemble", *overrides])
+        env = make_env(cfg)
+        encoder, _ = make_representation(cfg, env)
+        policy = make_policy(cfg, encoder, make_world_model(cfg, encoder, env), env)
+        assert isinstance(policy, LatentMPCPolicy) and (policy.stop_margin, policy.stop_check) == (margin, check)
+    cfg = _cfg(tmp_path, ["dynamics.model=ensemble", "planning.stop_margin=auto"])
+    with pytest.raises(ValueError, match="planning.stop_margin=auto needs the held-out one-step error"):
         make_policy(cfg, encoder, make_world_model(cfg, encoder, env), env)
 
 
@@ -770,6 +775,41 @@ def test_stop_check_auto_keeps_the_check_unless_the_train_goals_end_lower_withou
     with pytest.raises(ValueError, match="planning.stop_check=auto chooses the check of the stop gate"):
         evaluation.choose_stop_check(_cfg(tmp_path / "unit", ["planning.stop_check=auto", "planning.stop_margin=null"]),
                                      encoder, model, env=env)
+
+
+def test_dynamics_swap_script_closes_the_loop_with_the_mlp_ensemble_on_the_runs_encoder(tmp_path):
+    """scripts/dynamics_swap.py: NeRF-dy's ensemble trained on the run's embeddings (saved for reuse), the run's
+    planning settings over it with LatentMPCPolicy's gate open, the gates replayed; the episodes are the run's own
+    (the same start states as its metrics.json on the test goals)."""
+    from deformnet_rl.scoring import gate_replay
+
+    deformnet.main(_cfg(tmp_path, ["collect.rounds=0", "diagnostics.planner_episodes=0",
+                                   "evaluation.compare_oracle=false", "planning.stop_check=true"]))
+    command = [sys.executable, "scripts/dynamics_swap.py", str(tmp_path / "checkpoint.pt"), "--episodes", "2"]
+    first = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+    assert first.returncode == 0, first.stderr
+    assert "model 1/1 (ensemble)" in first.stderr and "| MLP ensemble | margin 0 + check |" in first.stdout
+    assert "| the run's DeformNet (its metrics.json) | the run's |" in first.stdout
+    assert (tmp_path / "imagined_ranking" / "ensemble.pt").is_file()
+    out = json.loads((tmp_path / "dynamics_swap" / "test.json").read_text())
+    run = json.loads((tmp_path / "metrics.json").read_text())["methods"]["DeformNet"]["episodes"]
+    assert [ep["start_chamfer_distance"] for ep in out["episodes"]] == [ep["start_chamfer_distance"] for ep in run[:2]]
+    for ep in out["episodes"]:
+        assert ep["steps"] == 3 and len(ep["predicted_gain"]) == len(ep["predicted_gain_check"]) == 3
+    gates = out["gates"]
+    assert gates["margin 0 + check"]["costs"] == gate_replay(out["episodes"], ["chamfer_distance"], 0.0,
+                                                             check=True)["costs"]
+    assert all(a <= b for a, b in zip(gates["margin 0 + check"]["steps"], gates["margin 0"]["steps"], strict=True))
+    again = subprocess.run([*command, "--split", "train"], capture_output=True, text=True, cwd=ROOT)
+    assert again.returncode == 0 and "model 1/1" not in again.stderr, again.stderr  # the saved ensemble is reused
+    assert "train goals" in again.stdout and "the run's DeformNet" not in again.stdout
+    for bad, message in ((["--episodes", "0"], "--episodes: expected a positive integer, got 0"),
+                         (["--split", "tset"], "invalid choice: 'tset'")):
+        refused = subprocess.run([*command[:3], *bad], capture_output=True, text=True, cwd=ROOT)
+        assert refused.returncode != 0 and message in refused.stderr and "Traceback" not in refused.stderr
+    missing = subprocess.run([sys.executable, "scripts/dynamics_swap.py", str(tmp_path / "none.pt")],
+                             capture_output=True, text=True, cwd=ROOT)
+    assert missing.returncode != 0 and "no checkpoint at" in missing.stderr
 
 
 def test_ensemble_gate_script_trains_members_and_replays_their_gate_on_the_open_episodes(tmp_path):

@@ -779,21 +779,19 @@ def make_policy(cfg: DictConfig, encoder, world_model, env, *, rungs: list[dict]
     if planner is None:
         return None
     encoder_module = encoder.as_tensordict_module()
-    if isinstance(world_model, LatentDynamicsEnsemble):
-        if cfg.planning.stop_margin is not None:
-            raise ValueError(f"planning.stop_margin={cfg.planning.stop_margin}: the stop gate reads the RSSM's posterior and has no "
-                             f"version for dynamics.model={cfg.dynamics.model}; add planning.stop_margin=null (as "
-                             "method=nerf_dy does)")
-        return LatentMPCPolicy(encoder_module, planner)
     abstain = resolve_abstain(cfg, rungs)
     # abstaining is the gate at an infinite margin: every evaluation episode stops before its first action (the
     # collection rounds, which do not read the gate, still act)
     margin = float("inf") if abstain and abstain["abstained"] else resolve_stop_margin(cfg, world_model, rungs)
-    policy = DeformNetMPCPolicy(encoder_module, world_model, planner, stop_margin=margin,
-                                gain_start="decoded" if cfg.dynamics.decode_initial else "encoder",
-                                # auto: the check, until the evaluation chooses (choose_stop_check in evaluation.py);
-                                # the collection rounds do not read the gate, the diagnostics' closed loop does
-                                stop_check=cfg.planning.stop_check is not False)
+    # auto: the check, until the evaluation chooses (choose_stop_check in evaluation.py); the collection rounds do
+    # not read the gate, the diagnostics' closed loop does
+    check = cfg.planning.stop_check is not False
+    if isinstance(world_model, LatentDynamicsEnsemble):  # NeRF-dy's model: the same gate on its deterministic step
+        policy = LatentMPCPolicy(encoder_module, planner, stop_margin=margin, stop_check=check)
+    else:
+        policy = DeformNetMPCPolicy(encoder_module, world_model, planner, stop_margin=margin,
+                                    gain_start="decoded" if cfg.dynamics.decode_initial else "encoder",
+                                    stop_check=check)
     policy.abstain = abstain  # what planning.abstain read and decided (None without it), for the results
     return policy
 

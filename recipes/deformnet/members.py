@@ -12,7 +12,7 @@ import tempfile
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from deformnet_recipes.deformnet.deformnet import dynamics_update, make_relabeler, update_goal_pool
@@ -43,12 +43,14 @@ def train_on_run_buffer(cfg: DictConfig, state: dict, run_dir: Path, encoder, re
             raise SystemExit(f"{run_dir / 'buffer'}: holds {len(sequences)} transitions, the checkpoint "
                              f"{state['buffer_len']}: the run did not end cleanly; resume it first")
         kept = {k: v.clone() for k, v in encoder.state_dict().items()}
+        was = encoder.training
         refresh_embeddings(sequences, encoder)  # refits the standardisation on the same clouds: unchanged
         for key, value in encoder.state_dict().items():
             if not torch.allclose(value, kept[key], atol=1e-5):
                 raise SystemExit(f"re-encoding the buffer changed the encoder's {key!r}: the buffer is not the "
                                  "one the run's model last trained on")
         encoder.load_state_dict(kept)  # the refit agrees to rounding; the caller goes on with the run's own encoder
+        encoder.train(was)
         lr = cfg.dynamics.ensemble.lr if cfg.dynamics.model == "ensemble" else cfg.dynamics.lr
         models = []
         for k, seed in enumerate(seeds):
@@ -65,3 +67,20 @@ def train_on_run_buffer(cfg: DictConfig, state: dict, run_dir: Path, encoder, re
         return models
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
+
+
+def nerf_dy_model(cfg: DictConfig, state: dict, checkpoint: Path, encoder, renderer, env):
+    """NeRF-dy's MLP ensemble (``dynamics.model=ensemble`` with the run's ``dynamics.ensemble`` settings and action
+    encoding) on the run's embeddings: loaded from ``<run>/imagined_ranking/ensemble.pt``, or trained by
+    :func:`train_on_run_buffer` (seed ``seed + 1``) and saved there. In eval mode."""
+    cfg = OmegaConf.merge(cfg, {"dynamics": {"model": "ensemble"}})
+    saved = Path(checkpoint).parent / "imagined_ranking" / "ensemble.pt"
+    if saved.exists():
+        model = make_world_model(cfg, encoder, env)
+        model.load_state_dict(torch.load(saved, weights_only=True))
+        return model.eval()
+    with torch.enable_grad():
+        (model,) = train_on_run_buffer(cfg, state, Path(checkpoint).parent, encoder, renderer, env, [cfg.seed + 1])
+    saved.parent.mkdir(exist_ok=True)
+    torch.save(model.state_dict(), saved)
+    return model

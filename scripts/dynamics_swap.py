@@ -1,0 +1,104 @@
+"""Close the loop with another dynamics model on a run's own encoder: NeRF-dy's MLP ensemble in place of the RSSM.
+
+``scripts/imagined_ranking.py --dynamics ensemble`` measures whether NeRF-dy's deterministic MLP ensemble, trained
+on a finished run's embeddings, predicts what actions do better than the run's RSSM. This script asks the rung
+above: plan with it. The run's encoder, the ensemble (the one ``imagined_ranking.py`` saved to
+``<run>/imagined_ranking/ensemble.pt``, or trained the same way: ``deformnet_recipes.deformnet.members``), and the
+run's planning settings (iCEM, objective, horizon) over :class:`~deformnet_rl.latent_dynamics.LatentDynamicsEnv`,
+with the stop gate of :class:`~deformnet_rl.latent_dynamics.LatentMPCPolicy`:
+
+    python scripts/dynamics_swap.py <run>/checkpoint.pt --split test
+
+Episode ``i`` is seeded ``seed + 1000 + i`` as the recipe's evaluation, so the rows pair with the run's own
+``metrics.json`` (same goals, same start states; checked against its No-op costs where the split is the test one).
+The episodes run with the gate open (``stop_margin=-inf``, both heads' gains logged), and the gates are replayed on
+them (:func:`deformnet_rl.scoring.gate_replay`): none, margin 0, and margin 0 with the check (the recipe's cpu_long
+gate). Results go to ``<run>/dynamics_swap/<split>.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+from omegaconf import OmegaConf
+
+from deformnet_recipes.deformnet.deformnet_utils import (
+    checkpoint_config,
+    make_env,
+    make_policy,
+    trained_models,
+)
+from deformnet_recipes.deformnet.evaluation import evaluate_policy, noop_episodes
+from deformnet_recipes.deformnet.members import nerf_dy_model
+from deformnet_rl.checkpoint import load_checkpoint
+from deformnet_rl.scoring import cost_of, cost_reduction, gate_replay
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("checkpoint", type=Path, help="a finished recipe run's checkpoint.pt (an RSSM run)")
+    parser.add_argument("--split", default="test", choices=["train", "test"], help="the goals (default: test)")
+    parser.add_argument("--episodes", type=int, default=None, help="default: the run's evaluation.episodes")
+    args = parser.parse_args()
+    if not args.checkpoint.is_file():
+        raise SystemExit(f"dynamics_swap: no checkpoint at {args.checkpoint}")
+    if args.episodes is not None and args.episodes < 1:
+        raise SystemExit(f"--episodes: expected a positive integer, got {args.episodes}")
+    state = load_checkpoint(args.checkpoint)
+    cfg = checkpoint_config(state)
+    if cfg.dynamics.model != "rssm":
+        raise SystemExit(f"{args.checkpoint}: dynamics.model={cfg.dynamics.model}; this script swaps an RSSM run's "
+                         "dynamics for NeRF-dy's ensemble")
+    env = make_env(cfg, goal_split=args.split, seed=cfg.seed + 1000)
+    encoder, renderer, _ = trained_models(cfg, state, env)
+    model = nerf_dy_model(cfg, state, args.checkpoint, encoder, renderer, env)
+    encoder.eval()
+    swapped = OmegaConf.merge(cfg, {"dynamics": {"model": "ensemble"}, "planning": {
+        "stop_margin": float("-inf"), "stop_check": True, "abstain": False}})
+    policy = make_policy(swapped, encoder, model, env)
+    episodes = args.episodes or cfg.evaluation.episodes
+    seed = cfg.seed + 1000
+    rows, _ = evaluate_policy(env, policy, episodes, cfg.env.max_steps, seed=seed, desc=f"evaluate ({args.split})")
+    env.close()
+    metrics = list(cfg.task.metrics)
+    noop = [cost_of(ep, metrics)[1] for ep in noop_episodes(rows)]
+    run_rows = None
+    run_metrics = args.checkpoint.parent / "metrics.json"
+    if args.split == "test" and run_metrics.exists():
+        methods = json.loads(run_metrics.read_text())["methods"]
+        run_rows = {name: m["episodes"] for name, m in methods.items() if "episodes" in m}
+        own_noop = [cost_of(ep, metrics)[1] for ep in noop_episodes(run_rows.get("DeformNet", rows))]
+        if len(own_noop) >= len(noop) and not np.allclose(own_noop[:len(noop)], noop):
+            raise SystemExit(f"{run_metrics}: its No-op costs differ from these episodes': not the same goals and "
+                             "start states")
+    gates = {"no gate": gate_replay(rows, metrics, float("-inf")), "margin 0": gate_replay(rows, metrics, 0.0),
+             "margin 0 + check": gate_replay(rows, metrics, 0.0, check=True)}
+    out = {}
+    for name, g in gates.items():
+        out[name] = {"costs": g["costs"], "steps": g["steps"], "ratio": float(np.mean(g["costs"]) / np.mean(noop)),
+                     "reduction": cost_reduction(g["costs"], noop, seed=cfg.seed)}
+    cost_name = cost_of(rows[0], metrics)[0]
+    print(f"\n{cfg.task.name}, {args.split} goals, {episodes} episodes (seed {seed} + i), the run's encoder with "
+          f"NeRF-dy's MLP ensemble ({model.members} members); No-op {cost_name} {np.mean(noop):.4g}")
+    print("| planner | gate | cost / No-op | removed [95%] | steps kept |\n|---|---|---|---|---|")
+    for name, g in out.items():
+        r = g["reduction"]
+        print(f"| MLP ensemble | {name} | {g['ratio']:.2f} | {r['mean']:+.2f} [{r['low']:+.2f}, {r['high']:+.2f}] | "
+              f"{np.mean(g['steps']):.1f} |")
+    if run_rows:
+        for name in ("DeformNet", "Random"):
+            if name in run_rows and len(run_rows[name]) >= episodes:
+                costs = [cost_of(ep, metrics)[1] for ep in run_rows[name][:episodes]]
+                r = cost_reduction(costs, noop, seed=cfg.seed)
+                print(f"| the run's {name} (its metrics.json) | the run's | {np.mean(costs) / np.mean(noop):.2f} | "
+                      f"{r['mean']:+.2f} [{r['low']:+.2f}, {r['high']:+.2f}] | |")
+    path = args.checkpoint.parent / "dynamics_swap" / f"{args.split}.json"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(json.dumps({"episodes": rows, "noop": noop, "gates": out, "members": model.members}, indent=1))
+    print(f"results: {path}")
+
+
+if __name__ == "__main__":
+    main()
