@@ -13,7 +13,8 @@ Episode ``i`` is seeded ``seed + 1000 + i`` as the recipe's evaluation, so the r
 ``metrics.json`` (same goals, same start states; checked against its No-op costs where the split is the test one).
 The episodes run with the gate open (``stop_margin=-inf``, both heads' gains logged), and the gates are replayed on
 them (:func:`deformnet_rl.scoring.gate_replay`): none, margin 0, and margin 0 with the check (the recipe's cpu_long
-gate). Results go to ``<run>/dynamics_swap/<split>.json``.
+gate). Results go to ``<run>/dynamics_swap/<split>.json``. ``--override planning.KEY=VALUE`` changes the planner's
+settings (the file name then says which).
 """
 from __future__ import annotations
 
@@ -41,7 +42,13 @@ def main() -> None:
     parser.add_argument("checkpoint", type=Path, help="a finished recipe run's checkpoint.pt (an RSSM run)")
     parser.add_argument("--split", default="test", choices=["train", "test"], help="the goals (default: test)")
     parser.add_argument("--episodes", type=int, default=None, help="default: the run's evaluation.episodes")
+    parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                        help="a planning.* key of the run's config to change (repeatable), e.g. planning.optim_steps=1")
     args = parser.parse_args()
+    for item in args.override:
+        key, eq, _ = item.partition("=")
+        if not eq or not key.startswith("planning.") or key in ("planning.stop_margin", "planning.stop_check"):
+            raise SystemExit(f"--override {item!r}: expected planning.KEY=VALUE (the gate's keys are the script's own)")
     if not args.checkpoint.is_file():
         raise SystemExit(f"dynamics_swap: no checkpoint at {args.checkpoint}")
     if args.episodes is not None and args.episodes < 1:
@@ -55,7 +62,11 @@ def main() -> None:
     encoder, renderer, _ = trained_models(cfg, state, env)
     model = nerf_dy_model(cfg, state, args.checkpoint, encoder, renderer, env)
     encoder.eval()
-    swapped = OmegaConf.merge(cfg, {"dynamics": {"model": "ensemble"}, "planning": {
+    for item in args.override:
+        key = item.partition("=")[0]
+        if OmegaConf.select(cfg, key, default="__missing__") == "__missing__":
+            raise SystemExit(f"--override {item!r}: the run's config has no {key}")
+    swapped = OmegaConf.merge(cfg, OmegaConf.from_dotlist(args.override), {"dynamics": {"model": "ensemble"}, "planning": {
         "stop_margin": float("-inf"), "stop_check": True, "abstain": False}})
     policy = make_policy(swapped, encoder, model, env)
     episodes = args.episodes or cfg.evaluation.episodes
@@ -81,7 +92,8 @@ def main() -> None:
                      "reduction": cost_reduction(g["costs"], noop, seed=cfg.seed)}
     cost_name = cost_of(rows[0], metrics)[0]
     print(f"\n{cfg.task.name}, {args.split} goals, {episodes} episodes (seed {seed} + i), the run's encoder with "
-          f"NeRF-dy's MLP ensemble ({model.members} members); No-op {cost_name} {np.mean(noop):.4g}")
+          f"NeRF-dy's MLP ensemble ({model.members} members){''.join(', ' + o for o in args.override)}; "
+          f"No-op {cost_name} {np.mean(noop):.4g}")
     print("| planner | gate | cost / No-op | removed [95%] | steps kept |\n|---|---|---|---|---|")
     for name, g in out.items():
         r = g["reduction"]
@@ -94,7 +106,8 @@ def main() -> None:
                 r = cost_reduction(costs, noop, seed=cfg.seed)
                 print(f"| the run's {name} (its metrics.json) | the run's | {np.mean(costs) / np.mean(noop):.2f} | "
                       f"{r['mean']:+.2f} [{r['low']:+.2f}, {r['high']:+.2f}] | |")
-    path = args.checkpoint.parent / "dynamics_swap" / f"{args.split}.json"
+    suffix = "".join(f"_{item.removeprefix('planning.').replace('=', '')}" for item in args.override)
+    path = args.checkpoint.parent / "dynamics_swap" / f"{args.split}{suffix}.json"
     path.parent.mkdir(exist_ok=True)
     path.write_text(json.dumps({"episodes": rows, "noop": noop, "gates": out, "members": model.members}, indent=1))
     print(f"results: {path}")

@@ -803,8 +803,14 @@ def test_dynamics_swap_script_closes_the_loop_with_the_mlp_ensemble_on_the_runs_
     again = subprocess.run([*command, "--split", "train"], capture_output=True, text=True, cwd=ROOT)
     assert again.returncode == 0 and "model 1/1" not in again.stderr, again.stderr  # the saved ensemble is reused
     assert "train goals" in again.stdout and "the run's DeformNet" not in again.stdout
+    lighter = subprocess.run([*command, "--override", "planning.optim_steps=1", "--override", "planning.top_k=2"],
+                             capture_output=True, text=True, cwd=ROOT)
+    assert lighter.returncode == 0 and "planning.optim_steps=1, planning.top_k=2" in lighter.stdout, lighter.stderr
+    assert (tmp_path / "dynamics_swap" / "test_optim_steps1_top_k2.json").is_file()
     for bad, message in ((["--episodes", "0"], "--episodes: expected a positive integer, got 0"),
-                         (["--split", "tset"], "invalid choice: 'tset'")):
+                         (["--split", "tset"], "invalid choice: 'tset'"),
+                         (["--override", "planning.stop_margin=1"], "expected planning.KEY=VALUE"),
+                         (["--override", "planning.nope=1"], "the run's config has no planning.nope")):
         refused = subprocess.run([*command[:3], *bad], capture_output=True, text=True, cwd=ROOT)
         assert refused.returncode != 0 and message in refused.stderr and "Traceback" not in refused.stderr
     missing = subprocess.run([sys.executable, "scripts/dynamics_swap.py", str(tmp_path / "none.pt")],

@@ -12,7 +12,7 @@ dynamics:
   ensemble:
     members: 1             # NeRF-dy's single MLP; members=5 is the ensemble measured in the README
 planning:
-  stop_margin: null        # the stop gate reads the RSSM's posterior (DeformNet's); NeRF-dy plans every step, as published
+  stop_margin: null        # NeRF-dy plans every step, as published (the stop gate works with its model too: set a margin)
   stop_check: false        # part of that gate (preset=cpu_long turns it on for DeformNet)
 
 hydra:
