@@ -270,6 +270,11 @@ class DeformNetEnsembleMPCPolicy(DeformNetMPCPolicy):
     def _estimate(self, latent: dict, embedding: torch.Tensor, is_init: torch.Tensor, shape: torch.Size):
         states, beliefs = [], []
         s_dim, b_dim = self.world_model.state_dim, self.world_model.belief_dim
+        for key, size in zip(("state", "belief"), self._latent_sizes(), strict=True):
+            if latent[key].shape[-1] != size:
+                raise ValueError(f"DeformNetEnsembleMPCPolicy: the carried {key!r} has {latent[key].shape[-1]} "
+                                 f"entries, {len(self.models)} models carry {size}; build the env's primer with this "
+                                 "policy's make_tensordict_primer()")
         for k, estimator in enumerate(self.state_estimators):
             own = {"state": latent["state"][..., k * s_dim:(k + 1) * s_dim],
                    "belief": latent["belief"][..., k * b_dim:(k + 1) * b_dim],

@@ -205,6 +205,19 @@ def test_ensemble_policy_filters_each_model_and_gates_on_the_worst_gain_in_a_col
     assert data["member_gains"][..., 1].isnan().all()  # no check: the other head's gains are not computed
 
 
+def test_ensemble_policy_names_a_latent_carried_for_another_number_of_models():
+    models = _models(2)
+    encoder = _encoder()
+    encoder(_observation(0))
+    policy = DeformNetEnsembleMPCPolicy(encoder, ICEMPlanner(DeformNetEnsembleLatentEnv(models, SPEC), 2, 1, 4, 2,
+                                                             seed=0))
+    one = models[0]
+    carried = _observation(1).update({"state": torch.zeros(one.state_dim), "belief": torch.zeros(one.belief_dim),
+                                      "previous_action": torch.zeros(A), "is_init": torch.tensor([False])})
+    with pytest.raises(ValueError, match=r"the carried 'state' has 16 entries, 2 models carry 32"):
+        policy(carried)
+
+
 def test_ensemble_policy_needs_a_planner_over_an_ensemble_env():
     models = _models(1)
     planner = CEMPlanner(DeformNetLatentEnv(models[0], SPEC), planning_horizon=2, optim_steps=1, num_candidates=4,
