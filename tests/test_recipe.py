@@ -816,6 +816,24 @@ def test_dynamics_swap_script_closes_the_loop_with_the_mlp_ensemble_on_the_runs_
     missing = subprocess.run([sys.executable, "scripts/dynamics_swap.py", str(tmp_path / "none.pt")],
                              capture_output=True, text=True, cwd=ROOT)
     assert missing.returncode != 0 and "no checkpoint at" in missing.stderr
+    # scripts/cd_alignment_probe.py on the same run: its encoder before and after the alignment, the buffer only read
+    storage = tmp_path / "buffer" / "storage"
+    before = {p: p.stat().st_mtime_ns for p in storage.rglob("*") if p.is_file()}
+    probe = [sys.executable, "scripts/cd_alignment_probe.py", str(tmp_path / "checkpoint.pt"), "--heldout",
+             str(tmp_path / "heldout.pt"), "--updates", "3", "--batch", "4", "--samples", "0", "--json",
+             str(tmp_path / "probe.json")]
+    done = subprocess.run(probe, capture_output=True, text=True, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    assert "| the run's |" in done.stdout and "| aligned |" in done.stdout and "3 updates of 4" in done.stdout
+    assert {p: p.stat().st_mtime_ns for p in storage.rglob("*") if p.is_file()} == before
+    figures = json.loads((tmp_path / "probe.json").read_text())
+    assert len(figures["losses"]) == 3 and all(loss == loss and abs(loss) < float("inf") for loss in figures["losses"])
+    for r in (figures["before"], figures["after"]):
+        assert -1 <= r["embedding_cd_spearman"] <= 1 and -1 <= r["test"]["distance_gain_spearman_observed"] <= 1
+    for bad, message in ((["--batch", "2"], "--batch: expected at least 3, got 2"),
+                         (["--heldout", str(tmp_path / "none.pt")], "no file at")):
+        refused = subprocess.run([*probe[:5], *bad], capture_output=True, text=True, cwd=ROOT)
+        assert refused.returncode != 0 and message in refused.stderr and "Traceback" not in refused.stderr
 
 
 def test_ensemble_gate_script_trains_members_and_replays_their_gate_on_the_open_episodes(tmp_path):

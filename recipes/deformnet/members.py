@@ -7,6 +7,7 @@ run's folder.
 """
 from __future__ import annotations
 
+import contextlib
 import shutil
 import tempfile
 from pathlib import Path
@@ -34,14 +35,7 @@ def train_on_run_buffer(cfg: DictConfig, state: dict, run_dir: Path, encoder, re
     files are only read, and ``encoder`` is left as it was given. ``SystemExit`` names a buffer that does not match the checkpoint.
     """
     updates = int(state["progress"]["dyn_updates"]) if updates is None else updates
-    scratch = Path(tempfile.mkdtemp(prefix="ensemble_gate."))
-    try:
-        shutil.copytree(run_dir / "buffer", scratch / "buffer")
-        sequences, _ = make_replay_buffer(cfg, scratch)
-        sequences.loads(scratch / "buffer")
-        if len(sequences) != state["buffer_len"]:
-            raise SystemExit(f"{run_dir / 'buffer'}: holds {len(sequences)} transitions, the checkpoint "
-                             f"{state['buffer_len']}: the run did not end cleanly; resume it first")
+    with run_buffer(cfg, state, run_dir) as sequences:
         kept = {k: v.clone() for k, v in encoder.state_dict().items()}
         was = encoder.training
         refresh_embeddings(sequences, encoder)  # refits the standardisation on the same clouds: unchanged
@@ -65,6 +59,21 @@ def train_on_run_buffer(cfg: DictConfig, state: dict, run_dir: Path, encoder, re
                 dynamics_update(cfg, sequences, relabeler, loss, optim, model)
             models.append(model.eval())
         return models
+
+
+@contextlib.contextmanager
+def run_buffer(cfg: DictConfig, state: dict, run_dir: Path):
+    """The run's replay buffer, loaded from a scratch copy (the run's files are only read; the copy is removed on
+    exit). ``SystemExit`` names a buffer whose length is not the checkpoint's."""
+    scratch = Path(tempfile.mkdtemp(prefix="ensemble_gate."))
+    try:
+        shutil.copytree(run_dir / "buffer", scratch / "buffer")
+        sequences, _ = make_replay_buffer(cfg, scratch)
+        sequences.loads(scratch / "buffer")
+        if len(sequences) != state["buffer_len"]:
+            raise SystemExit(f"{run_dir / 'buffer'}: holds {len(sequences)} transitions, the checkpoint "
+                             f"{state['buffer_len']}: the run did not end cleanly; resume it first")
+        yield sequences
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
