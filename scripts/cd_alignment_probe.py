@@ -7,7 +7,7 @@ views, not to measure the task's cost. This probe asks whether an auxiliary loss
 the stored states' true Chamfer distance (the same privileged particles the goal relabeling reads) would fix that
 rung, before any of it goes into the recipe:
 
-    python scripts/cd_alignment_probe.py <run>/checkpoint.pt --heldout h9000.pt --updates 300
+    python scripts/cd_alignment_probe.py <run>/checkpoint.pt --heldout h9000.pt --updates 300 [--close-loop]
 
 It fine-tunes a copy of the run's encoder on the run's stored states (the buffer is only read) with
 ``mean over pairs of (d_ij / mean d - c_ij / mean c)^2``, where ``d`` is the distance between two states' embeddings
@@ -17,6 +17,12 @@ aligned one, on the held-out trajectories: the rank correlation of embedding dis
 states, and, per goal split, the within-goal rank correlation of the distance gain on the true next state with the
 true gain (``imagined_diagnostics``' ``_observed`` figures, which depend on the embeddings alone), with 95%
 intervals over trajectories.
+
+``--close-loop`` goes one rung up, the recipe's way: the buffer is re-encoded with the aligned encoder after refitting
+its standardisation (``refresh_embeddings``), a fresh RSSM of the run's config is trained on it (the run's number of
+dynamics updates and relabeling, seed ``seed + 1``; ``deformnet_recipes.deformnet.members``), and the run's policy
+settings close the loop on the test goals with them, on the run's own evaluation episodes (seeds ``seed + 1000 + i``),
+beside the run's own figure. The rung is read again after the refit.
 """
 from __future__ import annotations
 
@@ -29,11 +35,18 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from deformnet_recipes.deformnet.deformnet_utils import checkpoint_config, make_env, trained_models
-from deformnet_recipes.deformnet.members import run_buffer
+from deformnet_recipes.deformnet.deformnet_utils import (
+    checkpoint_config,
+    make_env,
+    make_policy,
+    trained_models,
+)
+from deformnet_recipes.deformnet.evaluation import evaluate_policy, noop_episodes
+from deformnet_recipes.deformnet.members import run_buffer, train_on_run_buffer
 from deformnet_recipes.deformnet.rungs import goal_set, heldout_states, start_costs, true_costs
 from deformnet_rl.checkpoint import load_checkpoint
 from deformnet_rl.diagnostics import encoder_diagnostics, imagined_diagnostics, pairwise_chamfer
+from deformnet_rl.scoring import cost_of, cost_reduction
 
 
 def stored_states(cfg, state, run_dir: Path) -> tuple[torch.Tensor, torch.Tensor]:
@@ -80,6 +93,31 @@ def rungs(encoder, world_model, heldout, goals: dict, every: dict, horizon: int,
     return out
 
 
+def close_loop(cfg, state, checkpoint: Path, aligned, renderer, episodes: int | None) -> dict:
+    """The aligned encoder with a fresh RSSM on its embeddings, closing the loop on the test goals (``--close-loop``)."""
+    env = make_env(cfg, goal_split="test", seed=cfg.seed + 1000)
+    (model,) = train_on_run_buffer(cfg, state, checkpoint.parent, aligned, renderer, env, [cfg.seed + 1],
+                                   same_encoder=False)
+    aligned.eval()
+    policy = make_policy(cfg, aligned, model, env)
+    episodes = episodes or cfg.evaluation.episodes
+    rows, _ = evaluate_policy(env, policy, episodes, cfg.env.max_steps, seed=cfg.seed + 1000, desc="evaluate (test)")
+    env.close()
+    metrics = list(cfg.task.metrics)
+    noop = [cost_of(ep, metrics)[1] for ep in noop_episodes(rows)]
+    costs = [cost_of(ep, metrics)[1] for ep in rows]
+    out = {"costs": costs, "noop": noop, "steps": [ep["steps"] for ep in rows],
+           "ratio": float(np.mean(costs) / np.mean(noop)), "reduction": cost_reduction(costs, noop, seed=cfg.seed)}
+    run_metrics = checkpoint.parent / "metrics.json"
+    if run_metrics.exists():
+        run = json.loads(run_metrics.read_text())["methods"]["DeformNet"]["episodes"][:episodes]
+        if np.allclose([cost_of(ep, metrics)[1] for ep in noop_episodes(run)], noop):
+            run_costs = [cost_of(ep, metrics)[1] for ep in run]
+            out["run"] = {"ratio": float(np.mean(run_costs) / np.mean(noop)),
+                          "reduction": cost_reduction(run_costs, noop, seed=cfg.seed)}
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("checkpoint", type=Path, help="a finished recipe run's checkpoint.pt")
@@ -89,7 +127,12 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=1e-4, help="Adam's learning rate (default 1e-4)")
     parser.add_argument("--samples", type=int, default=2000, help="bootstrap resamples (0: no intervals)")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    parser.add_argument("--close-loop", action="store_true",
+                        help="also train a fresh RSSM on the aligned embeddings and evaluate it on the test goals")
+    parser.add_argument("--episodes", type=int, default=None, help="--close-loop's episodes (default: the run's)")
     args = parser.parse_args()
+    if args.episodes is not None and args.episodes < 1:
+        raise SystemExit(f"--episodes: expected a positive integer, got {args.episodes}")
     for name in ("updates", "batch"):
         if getattr(args, name) < (1 if name == "updates" else 3):
             raise SystemExit(f"--{name}: expected at least {1 if name == 'updates' else 3}, got {getattr(args, name)}")
@@ -102,7 +145,7 @@ def main() -> None:
         raise SystemExit(f"cd_alignment_probe: task {cfg.task.name} is scored by {cfg.task.metrics[0]}; the probe "
                          "aligns with Chamfer distance")
     env = make_env(cfg, goal_split="train", seed=cfg.seed)
-    encoder, _, world_model = trained_models(cfg, state, env)
+    encoder, renderer, world_model = trained_models(cfg, state, env)
     encoder.eval()
     clouds, particles = stored_states(cfg, state, args.checkpoint.parent)
     if clouds.shape[0] < args.batch:
@@ -118,6 +161,10 @@ def main() -> None:
     before = rungs(encoder, world_model, heldout, goals, every, horizon, samples, cfg.seed)
     aligned, losses = align(encoder, clouds, cd, args.updates, args.batch, args.lr, cfg.seed)
     after = rungs(aligned, world_model, heldout, goals, every, horizon, samples, cfg.seed)
+    closed = refit = None
+    if args.close_loop:
+        closed = close_loop(cfg, state, args.checkpoint, aligned, renderer, args.episodes)
+        refit = rungs(aligned, world_model, heldout, goals, every, horizon, samples, cfg.seed)
     print(f"\n{cfg.task.name}: {clouds.shape[0]} stored states, {args.updates} updates of {args.batch}; alignment loss "
           f"{np.mean(losses[:10]):.3f} (first 10) -> {np.mean(losses[-10:]):.3f} (last 10); "
           f"{heldout.batch_size[0]} held-out trajectories")
@@ -125,13 +172,23 @@ def main() -> None:
     key = "distance_gain_spearman_observed"
     print("| encoder | embedding-CD rho, held-out pairs | train goals: distance gain on the true next state | "
           "test goals: the same |\n|---|---|---|---|")
-    for name, r in (("the run's", before), ("aligned", after)):
+    table = [("the run's", before), ("aligned", after)] + ([("aligned, standardisation refit", refit)] if refit else [])
+    for name, r in table:
         print(f"| {name} | {r['embedding_cd_spearman']:+.2f} | {r['train'][key]:+.2f}{interval(r['train'], key)} | "
               f"{r['test'][key]:+.2f}{interval(r['test'], key)} |")
+    if closed:
+        print(f"\nclosed loop, test goals, {len(closed['costs'])} episodes (seed {cfg.seed + 1000} + i), the run's gate "
+              "settings:\n| model | cost / No-op | removed [95%] | steps |\n|---|---|---|---|")
+        rows = [("aligned encoder + fresh RSSM", closed)] + ([("the run's (its metrics.json)", closed["run"])]
+                                                              if "run" in closed else [])
+        for name, r in rows:
+            red = r["reduction"]
+            steps = f"{np.mean(r['steps']):.1f}" if "steps" in r else ""
+            print(f"| {name} | {r['ratio']:.2f} | {red['mean']:+.2f} [{red['low']:+.2f}, {red['high']:+.2f}] | {steps} |")
     if args.json:
         args.json.write_text(json.dumps({"task": cfg.task.name, "updates": args.updates, "batch": args.batch,
-                                         "lr": args.lr, "losses": losses, "before": before, "after": after},
-                                        indent=1))
+                                         "lr": args.lr, "losses": losses, "before": before, "after": after,
+                                         "refit": refit, "closed_loop": closed}, indent=1))
 
 
 if __name__ == "__main__":

@@ -830,7 +830,17 @@ def test_dynamics_swap_script_closes_the_loop_with_the_mlp_ensemble_on_the_runs_
     assert len(figures["losses"]) == 3 and all(loss == loss and abs(loss) < float("inf") for loss in figures["losses"])
     for r in (figures["before"], figures["after"]):
         assert -1 <= r["embedding_cd_spearman"] <= 1 and -1 <= r["test"]["distance_gain_spearman_observed"] <= 1
+    # --close-loop: a fresh RSSM on the aligned embeddings closes the loop on the run's own test episodes
+    closed = subprocess.run([*probe, "--close-loop", "--episodes", "2"], capture_output=True, text=True, cwd=ROOT)
+    assert closed.returncode == 0, closed.stderr
+    assert "| aligned encoder + fresh RSSM |" in closed.stdout and "| the run's (its metrics.json) |" in closed.stdout
+    assert "| aligned, standardisation refit |" in closed.stdout and "model 1/1 (rssm)" in closed.stderr
+    loop = json.loads((tmp_path / "probe.json").read_text())["closed_loop"]
+    run = json.loads((tmp_path / "metrics.json").read_text())["methods"]["DeformNet"]["episodes"][:2]
+    assert loop["noop"] == [ep["start_chamfer_distance"] for ep in run] and len(loop["costs"]) == 2
+    assert {p: p.stat().st_mtime_ns for p in storage.rglob("*") if p.is_file()} == before
     for bad, message in ((["--batch", "2"], "--batch: expected at least 3, got 2"),
+                         (["--episodes", "0"], "--episodes: expected a positive integer, got 0"),
                          (["--heldout", str(tmp_path / "none.pt")], "no file at")):
         refused = subprocess.run([*probe[:5], *bad], capture_output=True, text=True, cwd=ROOT)
         assert refused.returncode != 0 and message in refused.stderr and "Traceback" not in refused.stderr

@@ -26,24 +26,28 @@ from deformnet_recipes.deformnet.deformnet_utils import (
 
 
 def train_on_run_buffer(cfg: DictConfig, state: dict, run_dir: Path, encoder, renderer, env, seeds: list[int], *,
-                        updates: int | None = None) -> list:
+                        updates: int | None = None, same_encoder: bool = True) -> list:
     """One fresh ``dynamics.model`` of ``cfg`` per seed, trained on a scratch copy of the run's buffer.
 
     The buffer is re-encoded with ``encoder`` (the run's: the embeddings its dynamics trained on; checked
     unchanged), each model is trained for ``updates`` (default: as many as the run's model had) of the recipe's
     dynamics update with its goal relabeling (seeded by the model's seed), and returned in eval mode. The run's own
     files are only read, and ``encoder`` is left as it was given. ``SystemExit`` names a buffer that does not match the checkpoint.
+    ``same_encoder=False`` is for another encoder than the run's (one fine-tuned from it): the buffer is re-encoded
+    with it after refitting its standardisation, as the recipe does after a representation block, and the refit is
+    kept in ``encoder``.
     """
     updates = int(state["progress"]["dyn_updates"]) if updates is None else updates
     with run_buffer(cfg, state, run_dir) as sequences:
         kept = {k: v.clone() for k, v in encoder.state_dict().items()}
         was = encoder.training
         refresh_embeddings(sequences, encoder)  # refits the standardisation on the same clouds: unchanged
-        for key, value in encoder.state_dict().items():
-            if not torch.allclose(value, kept[key], atol=1e-5):
-                raise SystemExit(f"re-encoding the buffer changed the encoder's {key!r}: the buffer is not the "
-                                 "one the run's model last trained on")
-        encoder.load_state_dict(kept)  # the refit agrees to rounding; the caller goes on with the run's own encoder
+        if same_encoder:
+            for key, value in encoder.state_dict().items():
+                if not torch.allclose(value, kept[key], atol=1e-5):
+                    raise SystemExit(f"re-encoding the buffer changed the encoder's {key!r}: the buffer is not the "
+                                     "one the run's model last trained on")
+            encoder.load_state_dict(kept)  # the refit agrees to rounding; the caller goes on with the run's own
         encoder.train(was)
         lr = cfg.dynamics.ensemble.lr if cfg.dynamics.model == "ensemble" else cfg.dynamics.lr
         models = []
