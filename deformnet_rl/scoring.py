@@ -25,6 +25,8 @@ __all__ = [
     "cost_of",
     "cost_by_step",
     "gate_replay",
+    "gate_table",
+    "scored_gates",
     "cost_reduction",
     "cost_source",
     "cost_trace",
@@ -467,6 +469,25 @@ def gate_replay(episodes: Sequence[Mapping], metrics: Sequence[str], margin: flo
             agree += (gains[k] > 0) == bool(cost[k + 1] < cost[k])
     return {"costs": costs, "steps": kept, "agreement": agree / decisions if decisions else float("nan"),
             "decisions": decisions}
+
+
+def scored_gates(replays: Mapping[str, Mapping], noop_costs: Sequence[float], *, seed: int = 0) -> dict:
+    """Each :func:`gate_replay` result with its ``ratio`` (mean cost / mean No-op cost) and ``reduction``
+    (:func:`cost_reduction` against ``noop_costs``, the same episodes): ``{name: {costs, steps, ratio, reduction}}``."""
+    noop = float(np.mean(_finite_1d(noop_costs, "noop_costs")))
+    return {name: {"costs": g["costs"], "steps": g["steps"], "ratio": float(np.mean(g["costs"]) / noop),
+                   "reduction": cost_reduction(g["costs"], noop_costs, seed=seed)} for name, g in replays.items()}
+
+
+def gate_table(scored: Mapping[str, Mapping], *, first: Sequence[str] = ("gate",), label=lambda name: [name]) -> str:
+    """A markdown table of :func:`scored_gates`: ``first`` columns (``label(name)`` fills them), then the cost over
+    the No-op's, the removed fraction with its interval and the mean steps kept."""
+    lines = ["| " + " | ".join([*first, "cost / No-op", "removed [95%]", "steps kept"]) + " |",
+             "|" + "---|" * (len(first) + 3)]
+    for name, g in scored.items():
+        lines.append("| " + " | ".join([*label(name), f"{g['ratio']:.2f}", _format_reduction(g["reduction"]),
+                                        f"{np.mean(g['steps']):.1f}"]) + " |")
+    return "\n".join(lines)
 
 
 def step_ratios(results: Mapping[str, Mapping], metrics: Sequence[str], steps: int, *,

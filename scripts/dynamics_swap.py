@@ -34,7 +34,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
 from deformnet_recipes.deformnet.evaluation import evaluate_policy, noop_episodes
 from deformnet_recipes.deformnet.members import nerf_dy_model
 from deformnet_rl.checkpoint import load_checkpoint
-from deformnet_rl.scoring import cost_of, cost_reduction, gate_replay
+from deformnet_rl.scoring import cost_of, cost_reduction, gate_replay, gate_table, scored_gates
 
 
 def main() -> None:
@@ -86,19 +86,12 @@ def main() -> None:
                              "start states")
     gates = {"no gate": gate_replay(rows, metrics, float("-inf")), "margin 0": gate_replay(rows, metrics, 0.0),
              "margin 0 + check": gate_replay(rows, metrics, 0.0, check=True)}
-    out = {}
-    for name, g in gates.items():
-        out[name] = {"costs": g["costs"], "steps": g["steps"], "ratio": float(np.mean(g["costs"]) / np.mean(noop)),
-                     "reduction": cost_reduction(g["costs"], noop, seed=cfg.seed)}
+    out = scored_gates(gates, noop, seed=cfg.seed)
     cost_name = cost_of(rows[0], metrics)[0]
     print(f"\n{cfg.task.name}, {args.split} goals, {episodes} episodes (seed {seed} + i), the run's encoder with "
           f"NeRF-dy's MLP ensemble ({model.members} members){''.join(', ' + o for o in args.override)}; "
           f"No-op {cost_name} {np.mean(noop):.4g}")
-    print("| planner | gate | cost / No-op | removed [95%] | steps kept |\n|---|---|---|---|---|")
-    for name, g in out.items():
-        r = g["reduction"]
-        print(f"| MLP ensemble | {name} | {g['ratio']:.2f} | {r['mean']:+.2f} [{r['low']:+.2f}, {r['high']:+.2f}] | "
-              f"{np.mean(g['steps']):.1f} |")
+    print(gate_table(out, first=("planner", "gate"), label=lambda name: ["MLP ensemble", name]))
     if run_rows:
         for name in ("DeformNet", "Random"):
             if name in run_rows and len(run_rows[name]) >= episodes:

@@ -55,7 +55,7 @@ from deformnet_recipes.deformnet.members import train_on_run_buffer
 from deformnet_rl.checkpoint import load_checkpoint
 from deformnet_rl.ensemble import DeformNetEnsembleMPCPolicy
 from deformnet_rl.planners import DeformNetMPCPolicy
-from deformnet_rl.scoring import cost_of, cost_reduction, gate_replay
+from deformnet_rl.scoring import cost_of, gate_replay, gate_table, scored_gates
 
 
 class MemberGains:
@@ -132,12 +132,7 @@ def replay_plan(episodes: list[dict], metrics: list[str], noop: list[float], see
     gates = {"no gate": gate_replay(episodes, metrics, float("-inf")),
              "the run's model's gate": gated(slice(0, 1)),
              "every model's gate": gated(slice(None))}
-    return {name: _scored(g, noop, seed) for name, g in gates.items()}
-
-
-def _scored(gate: dict, noop: list[float], seed: int) -> dict:
-    return {"costs": gate["costs"], "steps": gate["steps"], "ratio": float(np.mean(gate["costs"]) / np.mean(noop)),
-            "reduction": cost_reduction(gate["costs"], noop, seed=seed)}
+    return scored_gates(gates, noop, seed=seed)
 
 
 def replay(episodes: list[dict], metrics: list[str], noop: list[float], seed: int) -> dict:
@@ -153,7 +148,7 @@ def replay(episodes: list[dict], metrics: list[str], noop: list[float], seed: in
         "+ members, both heads": gated(lambda ep: [min(min(g) for g in d) for d in ep["member_gains"]]),
         "+ members, embedding distance": gated(lambda ep: [min(g[0] for g in d) for d in ep["member_gains"]]),
     }
-    return {name: _scored(g, noop, seed) for name, g in gates.items()}
+    return scored_gates(gates, noop, seed=seed)
 
 
 def main() -> None:
@@ -215,11 +210,7 @@ def main() -> None:
     print(f"\n{cfg.task.name}, {args.split} goals, {episodes} episodes (seed {seed} + i), {len(members)} members, "
           f"{planned}; "
           f"No-op {cost_name} {np.mean(noop):.4g}")
-    print("| gate | cost / No-op | removed [95%] | steps kept |\n|---|---|---|---|")
-    for name, g in gates.items():
-        r = g["reduction"]
-        print(f"| {name} | {g['ratio']:.2f} | {r['mean']:+.2f} [{r['low']:+.2f}, {r['high']:+.2f}] | "
-              f"{np.mean(g['steps']):.1f} |")
+    print(gate_table(gates))
     path = out / (f"{args.split}_plan_{args.plan}.json" if args.plan else f"{args.split}.json")
     path.write_text(json.dumps({"episodes": rows, "noop": noop, "gates": gates, "members": len(members),
                                 "plan": args.plan}, indent=1))

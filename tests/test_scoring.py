@@ -280,3 +280,18 @@ def test_gate_calibration_plots_every_decision_and_names_a_file_without_gains(tm
     run = subprocess.run([sys.executable, "scripts/stop_gate.py", str(bad), "--margin", "auto"],
                          capture_output=True, text=True, cwd=root)
     assert run.returncode != 0 and "records no one_step_error_norm" in run.stderr
+
+
+def test_scored_gates_ratio_and_reduction_and_their_markdown_table():
+    from deformnet_rl.scoring import gate_table, scored_gates
+
+    replays = {"no gate": {"costs": [2.0, 4.0], "steps": [3, 3]}, "gate": {"costs": [1.0, 1.0], "steps": [0, 1]}}
+    scored = scored_gates(replays, [2.0, 2.0], seed=0)
+    assert scored["no gate"]["ratio"] == pytest.approx(1.5) and scored["gate"]["ratio"] == pytest.approx(0.5)
+    assert scored["gate"]["reduction"]["mean"] == pytest.approx(0.5) and scored["gate"]["steps"] == [0, 1]
+    table = gate_table(scored, first=("planner", "gate"), label=lambda name: ["p", name]).splitlines()
+    assert table[0] == "| planner | gate | cost / No-op | removed [95%] | steps kept |"
+    assert table[1] == "|---|---|---|---|---|"
+    assert table[3] == "| p | gate | 0.50 | +0.50 [+0.50, +0.50] | 0.5 |"
+    with pytest.raises(ValueError, match="noop_costs"):
+        scored_gates(replays, [float("nan"), 1.0])
