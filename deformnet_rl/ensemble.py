@@ -257,11 +257,15 @@ class DeformNetEnsembleMPCPolicy(DeformNetMPCPolicy):
         models = env.models
         super().__init__(encoder, models[0], planner, goal_keys=goal_keys, embedding_key=embedding_key,
                          goal_embedding_key=goal_embedding_key, action_key=action_key, **kwargs)
-        self.models = nn.ModuleList(models)
         self.state_estimators = [m.state_estimator() for m in models]
         self._last_gains: dict[str, torch.Tensor] = {}
         if self.stop_margin is not None:
             self.out_keys += ["member_gains"]
+
+    @property
+    def models(self) -> list[DeformNetWorldModel]:
+        """The planner's env's models, in the order of the latent's slices."""
+        return self.planner.env.models
 
     def _latent_sizes(self) -> tuple[int, int]:
         k = len(self.models)

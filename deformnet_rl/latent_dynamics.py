@@ -28,7 +28,7 @@ from torchrl.objectives import LossModule
 
 from deformnet_rl._validation import check_finite
 from deformnet_rl.modules.nerf import PositionalEncoding
-from deformnet_rl.planners.mpc import _goal_key, encode_observation_and_goal
+from deformnet_rl.planners.mpc import _goal_key, check_gate_arguments, encode_observation_and_goal, other_head
 from deformnet_rl.world_model import check_action_spec
 
 __all__ = ["EnsembleLinear", "LatentDynamicsEnsemble", "LatentDynamicsEnv", "LatentDynamicsLoss", "LatentMPCPolicy"]
@@ -352,12 +352,7 @@ class LatentMPCPolicy(TensorDictModuleBase):
         if not isinstance(planner, MPCPlannerBase) or not isinstance(planner.env, LatentDynamicsEnv):
             raise TypeError("planner: expected a torchrl MPCPlannerBase over a LatentDynamicsEnv, got "
                             f"{type(planner).__name__} over {type(getattr(planner, 'env', None)).__name__}")
-        if stop_margin is not None and (not isinstance(stop_margin, (int, float)) or stop_margin != stop_margin):
-            raise ValueError(f"stop_margin: expected a float or None, got {stop_margin!r}")
-        if not isinstance(stop_check, bool):
-            raise ValueError(f"stop_check: expected a bool, got {stop_check!r}")
-        if stop_check and stop_margin is None:
-            raise ValueError("stop_check=True: the check is part of the stop gate; set stop_margin too")
+        check_gate_arguments(stop_margin, stop_check)
         self.encoder, self.planner = encoder, planner
         self.stop_margin = None if stop_margin is None else float(stop_margin)
         self.stop_check = stop_check
@@ -401,8 +396,7 @@ class LatentMPCPolicy(TensorDictModuleBase):
             tensordict.set("predicted_gain", gain)
             stop = gain <= self.stop_margin
             if self.stop_check:
-                other = "sum" if self.planner.env.objective == "embedding_distance" else "embedding_distance"
-                check = self.predicted_gain(embedding, goal, action, objective=other)
+                check = self.predicted_gain(embedding, goal, action, objective=other_head(self.planner.env.objective))
                 tensordict.set("predicted_gain_check", check)
                 if self.stop_margin != float("-inf"):  # -inf: both gains logged, never stops
                     stop = stop | (check <= 0)

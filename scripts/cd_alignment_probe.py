@@ -56,11 +56,11 @@ def stored_states(cfg, state, run_dir: Path) -> tuple[torch.Tensor, torch.Tensor
         return stored["next", "point_cloud"].clone(), stored["next", "particles"].clone()
 
 
-def align(encoder, clouds: torch.Tensor, cd: np.ndarray, updates: int, batch: int, lr: float, seed: int):
-    """A copy of ``encoder`` fine-tuned so that embedding distances are proportional to ``cd`` (module docstring)."""
+def align(encoder, clouds: torch.Tensor, particles: np.ndarray, updates: int, batch: int, lr: float, seed: int):
+    """A copy of ``encoder`` fine-tuned so that embedding distances are proportional to the particles' CD (module
+    docstring); each update's CD is that of its own ``batch`` states only."""
     aligned = copy.deepcopy(encoder).train()
     optim = torch.optim.Adam(aligned.parameters(), lr=lr)
-    cd = torch.as_tensor(cd, dtype=torch.float32)
     generator = torch.Generator().manual_seed(seed)
     iu = torch.triu_indices(batch, batch, 1)
     losses = []
@@ -68,7 +68,7 @@ def align(encoder, clouds: torch.Tensor, cd: np.ndarray, updates: int, batch: in
         idx = torch.randperm(clouds.shape[0], generator=generator)[:batch]
         embedding = aligned(clouds[idx])[0]
         d = torch.cdist(embedding, embedding)[iu[0], iu[1]]
-        c = cd[idx][:, idx][iu[0], iu[1]]
+        c = torch.as_tensor(pairwise_chamfer(particles[idx.numpy()], particles[idx.numpy()]), dtype=torch.float32)[iu[0], iu[1]]
         loss = (d / d.mean().clamp_min(1e-8) - c / c.mean().clamp_min(1e-12)).pow(2).mean()
         optim.zero_grad()
         loss.backward()
@@ -150,7 +150,6 @@ def main() -> None:
     clouds, particles = stored_states(cfg, state, args.checkpoint.parent)
     if clouds.shape[0] < args.batch:
         raise SystemExit(f"{args.checkpoint.parent / 'buffer'}: {clouds.shape[0]} stored states, fewer than --batch")
-    cd = pairwise_chamfer(particles.numpy(), particles.numpy())
     heldout = torch.load(args.heldout, weights_only=False)
     goals = {split: goal_set(env, split) for split in ("train", "test")}
     every = {split: np.concatenate([start_costs(env, heldout, g)[:, None], true_costs(env, heldout, g)], axis=1)
@@ -159,7 +158,7 @@ def main() -> None:
     samples = args.samples if heldout.batch_size[0] >= 4 else 0
     horizon = int(cfg.planning.horizon)
     before = rungs(encoder, world_model, heldout, goals, every, horizon, samples, cfg.seed)
-    aligned, losses = align(encoder, clouds, cd, args.updates, args.batch, args.lr, cfg.seed)
+    aligned, losses = align(encoder, clouds, particles.numpy(), args.updates, args.batch, args.lr, cfg.seed)
     after = rungs(aligned, world_model, heldout, goals, every, horizon, samples, cfg.seed)
     closed = refit = None
     if args.close_loop:

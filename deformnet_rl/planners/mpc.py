@@ -50,6 +50,21 @@ def encode_observation_and_goal(encoder, tensordict: TensorDictBase, goal_keys: 
     return embedding, goal
 
 
+def other_head(objective: str) -> str:
+    """The objective the stop gate's check asks: the reward head's for the embedding distance, else the distance's."""
+    return "sum" if objective == "embedding_distance" else "embedding_distance"
+
+
+def check_gate_arguments(stop_margin, stop_check) -> None:
+    """``stop_margin`` a float (``-inf`` logs without stopping) or None, ``stop_check`` a bool that needs a margin."""
+    if stop_margin is not None and (not isinstance(stop_margin, (int, float)) or stop_margin != stop_margin):
+        raise ValueError(f"stop_margin: expected a float or None, got {stop_margin!r}")
+    if not isinstance(stop_check, bool):
+        raise ValueError(f"stop_check: expected a bool, got {stop_check!r}")
+    if stop_check and stop_margin is None:
+        raise ValueError("stop_check=True: the check is part of the stop gate; set stop_margin too")
+
+
 class DeformNetMPCPolicy(TensorDictModuleBase):
     """MPC in DeformNet's latent space, usable as the policy of a TorchRL ``Collector``.
 
@@ -169,9 +184,8 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
         if tuple(planner.action_spec.shape) != (world_model.action_dim,):
             raise ValueError(f"planner: its action spec has shape {tuple(planner.action_spec.shape)}, the world "
                              f"model expects ({world_model.action_dim},)")
+        check_gate_arguments(stop_margin, stop_check)
         if stop_margin is not None:
-            if not isinstance(stop_margin, (int, float)) or stop_margin != stop_margin:
-                raise ValueError(f"stop_margin: expected a float or None, got {stop_margin!r}")
             objective = getattr(planner.env, "objective", None)
             if objective not in ("sum", "terminal", "embedding_distance"):
                 raise ValueError("stop_margin: the gain needs the planner's env to be a DeformNetLatentEnv (with an "
@@ -180,10 +194,6 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
             raise ValueError(f"gain_particles: expected an int >= 1, got {gain_particles!r}")
         if gain_start not in ("encoder", "decoded"):
             raise ValueError(f"gain_start: expected 'encoder' or 'decoded', got {gain_start!r}")
-        if not isinstance(stop_check, bool):
-            raise ValueError(f"stop_check: expected a bool, got {stop_check!r}")
-        if stop_check and stop_margin is None:
-            raise ValueError("stop_check=True: the check is part of the stop gate; set stop_margin too")
         self.stop_check = stop_check
         self.gain_start = gain_start
         self.stop_margin = None if stop_margin is None else float(stop_margin)
@@ -286,7 +296,7 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
     @property
     def check_objective(self) -> str:
         """The other head's objective, which ``stop_check`` asks (item 7)."""
-        return "sum" if self.planner.env.objective == "embedding_distance" else "embedding_distance"
+        return other_head(self.planner.env.objective)
 
     def _latent_sizes(self) -> tuple[int, int]:
         """Sizes of the carried ``state`` and ``belief``."""
