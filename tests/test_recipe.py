@@ -650,6 +650,37 @@ def test_representation_rounds_freezes_the_encoder_after_that_many_rounds(tmp_pa
 
 
 
+def test_cd_alignment_trains_the_encoder_toward_the_stored_states_cd_and_is_logged(tmp_path):
+    """representation.cd_alignment.weight > 0: the alignment loss is added to the NeRF's on its own batch of stored
+    states, its error is logged, and the trained encoder's distances follow the stored states' CD more closely than
+    the same run's without it."""
+    from tensordict import TensorDict
+
+    from deformnet_rl.objectives import ChamferAlignmentLoss
+
+    extra = ["collect.rounds=0", "representation.updates=40", "representation.log_every=10", "dynamics.updates=3",
+             "evaluation.episodes=1", "evaluation.compare_random=false", "evaluation.compare_oracle=false",
+             "diagnostics.enabled=false"]
+    errors = {}
+    for weight in (0.0, 1.0):
+        out = tmp_path / f"w{weight}"
+        cfg = _cfg(out, [*extra, f"representation.cd_alignment.weight={weight}", "representation.cd_alignment.batch_size=6"])
+        deformnet.main(cfg)
+        state = load_checkpoint(out / "checkpoint.pt")
+        env = deformnet.make_env(cfg, goal_split="train", seed=cfg.seed)
+        encoder = deformnet.make_representation(cfg, env)[0]
+        env.close()
+        encoder.load_state_dict(state["encoder"])
+        stored = TensorDict.load_memmap(out / "buffer" / "storage")[: state["buffer_len"]]
+        states = TensorDict({"point_cloud": stored["next", "point_cloud"], "particles": stored["next", "particles"]},
+                            [state["buffer_len"]])
+        with torch.no_grad():
+            errors[weight] = float(ChamferAlignmentLoss(encoder.eval())(states)["cd_alignment_error"])
+        logged = "".join(p.read_text() for p in (out / "logs").rglob("*.csv") if "cd_alignment_error" in p.name)
+        assert bool(logged) == (weight > 0)
+    assert errors[1.0] < 0.7 * errors[0.0]
+
+
 def test_epochs_grow_each_rounds_updates_with_the_buffer(tmp_path, capsys):
     """representation.epochs / dynamics.epochs: each round takes that many passes over what the buffer holds then,
     so the MPC round, with one more trajectory stored, trains more than the first."""

@@ -76,6 +76,11 @@ def test_added_key_is_rejected_by_validation():
         ("dynamics.epochs=many", r"dynamics.epochs: expected a positive number of passes .* got 'many'"),
         ("dynamics.epochs=nan", r"dynamics.epochs: expected a positive number of passes .* got nan"),
         ("dynamics.relabel_regions=yes", r"dynamics.relabel_regions: expected true or false, got 'yes'"),
+        ("representation.cd_alignment.weight=-0.1", r"representation.cd_alignment.weight: expected a finite number "
+                                                    r">= 0, got -0.1"),
+        ("representation.cd_alignment.weight=nan", r"representation.cd_alignment.weight: expected a finite number"),
+        ("representation.cd_alignment.batch_size=2", r"representation.cd_alignment.batch_size: expected an integer "
+                                                     r">= 3 \(at least 3 pairs\), got 2"),
     ],
 )
 def test_bad_values_are_named(override, message):
@@ -378,3 +383,15 @@ def test_epochs_make_each_rounds_updates_follow_the_buffer_and_null_keeps_update
     assert progress["schedule"] == {"representation": [cfg.representation.updates, 250],
                                     "dynamics": [cfg.dynamics.updates, 4]}
     assert extend_schedule(cfg, progress, 1, 999) == {"representation": 250, "dynamics": 4}  # kept, not recomputed
+
+
+def test_the_cd_alignment_is_off_by_default_and_refused_on_a_task_not_scored_by_cd():
+    assert _compose([]).representation.cd_alignment.weight == 0
+    validate_config(_compose(["task=push", "representation.cd_alignment.weight=0.001"]))
+    with pytest.raises(ValueError, match=r"representation.cd_alignment.weight=0.001: the alignment follows the "
+                                         r"particles' Chamfer distance, but task write is scored by soft_iou"):
+        validate_config(_compose(["task=write", "representation.cd_alignment.weight=0.001"]))
+    # a checkpoint written before the option was trained without it
+    cfg = OmegaConf.to_container(_compose(["task=synthetic_poke"]), resolve=True)
+    cfg["representation"].pop("cd_alignment")
+    assert checkpoint_config({"config": cfg}).representation.cd_alignment.weight == 0

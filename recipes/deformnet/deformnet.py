@@ -41,6 +41,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_policy,
     make_replay_buffer,
     make_representation,
+    make_representation_loss,
     make_rotation_augmenter,
     make_worker_env,
     make_worker_policy,
@@ -90,16 +91,31 @@ from deformnet_rl.scoring import cost_of
 _FRAME_KEYS = ("point_cloud", "rgb", "depth", "intrinsics", "extrinsics")
 
 
-def nerf_frames(sample: TensorDictBase, use_next: bool) -> TensorDictBase:
+def nerf_frames(sample: TensorDictBase, use_next: bool, keys: tuple[str, ...] = _FRAME_KEYS) -> TensorDictBase:
     """The frames a NeRF step trains on: each sampled transition's current frame or, with ``use_next``, its
-    current or next frame at random (the next frame of a trajectory's last step is stored nowhere else)."""
-    frames = sample.select(*_FRAME_KEYS)
+    current or next frame at random (the next frame of a trajectory's last step is stored nowhere else).
+    ``keys``: the entries kept (the CD alignment's states take ``("point_cloud", "particles")``)."""
+    frames = sample.select(*keys)
     if use_next:
         pick = torch.rand(sample.batch_size) < 0.5
-        nxt = sample.get("next").select(*_FRAME_KEYS)
+        nxt = sample.get("next").select(*keys)
         frames = TensorDict({k: torch.where(pick.reshape(-1, *[1] * (frames[k].ndim - 1)), nxt[k], frames[k])
-                             for k in _FRAME_KEYS}, sample.batch_size)
+                             for k in keys}, sample.batch_size)
     return frames
+
+
+def representation_losses(cfg: DictConfig, step, frames) -> TensorDictBase:
+    """One representation update's losses: the NeRF's on a batch of frames and, with ``representation.cd_alignment``
+    on, the alignment's on its own batch of ``cd_alignment.batch_size`` stored states (drawn after the NeRF's, so
+    that a run with the alignment off draws what it always did)."""
+    r = cfg.representation
+    batch = nerf_frames(frames.sample(), r.train_on_next)
+    if r.cd_alignment.weight <= 0:
+        return step(batch)
+    storage = frames.storage  # read directly: the frames buffer's own batch size is the NeRF's
+    drawn = storage[torch.randint(len(storage), (r.cd_alignment.batch_size,))]
+    states = nerf_frames(drawn, r.train_on_next, keys=("point_cloud", "particles"))
+    return step(batch, states)
 
 
 def dynamics_update(cfg: DictConfig, sequences, relabeler: GoalRelabeler, loss, optim, world_model) -> dict:
@@ -393,7 +409,8 @@ def main(cfg: DictConfig) -> dict:
         print(f"resume=true but no checkpoint in {out}: starting fresh")
     if ranks.enabled:
         torch.manual_seed(cfg.seed + 7919 * ranks.rank)  # each rank draws its own batches (rank 0 as alone)
-    rep_step = ranks.wrap(nerf_loss)  # DDP: gradients averaged over the ranks; the loss modules when alone
+    # DDP: gradients averaged over the ranks; the loss modules when alone
+    rep_step = ranks.wrap(make_representation_loss(cfg, nerf_loss))
     dyn_step = ranks.wrap(dynamics_loss)
 
     def sync_buffer() -> None:
@@ -554,16 +571,21 @@ def main(cfg: DictConfig) -> dict:
                 t0 = time.perf_counter()
                 n_rep = min(block, rep_target - progress["rep_updates"])
                 for _ in range(n_rep):
-                    losses = rep_step(nerf_frames(frames.sample(), cfg.representation.train_on_next))
+                    losses = representation_losses(cfg, rep_step, frames)
                     rep_optim.zero_grad()
                     sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
                     rep_optim.step()
                     progress["rep_updates"] += 1
                     bar.update(1)
                     if progress["rep_updates"] % cfg.representation.log_every == 0:
-                        log_scalars(logger, {"representation/loss_rec": float(losses["loss_rec"].detach()),
-                                             "representation/psnr": float(losses["psnr"])}, progress["rep_updates"])
-                        bar.set_postfix(psnr=f"{float(losses['psnr']):.1f}")
+                        scalars = {"representation/loss_rec": float(losses["loss_rec"].detach()),
+                                   "representation/psnr": float(losses["psnr"])}
+                        postfix = {"psnr": f"{float(losses['psnr']):.1f}"}
+                        if "cd_alignment_error" in losses.keys():
+                            scalars["representation/cd_alignment_error"] = float(losses["cd_alignment_error"])
+                            postfix["cd_align"] = f"{float(losses['cd_alignment_error']):.3f}"
+                        log_scalars(logger, scalars, progress["rep_updates"])
+                        bar.set_postfix(**postfix)
                 mark("representation", t0)
                 t0 = time.perf_counter()
                 encoder_training = progress["rep_updates"] < rep_target

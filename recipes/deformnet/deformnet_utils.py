@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
+from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import Categorical, Composite, LazyMemmapStorage, TensorDictReplayBuffer, Unbounded
 from torchrl.data.replay_buffers.samplers import RandomSampler, SliceSampler
@@ -33,6 +34,7 @@ from deformnet_rl.latent_dynamics import (
 from deformnet_rl.modules.nerf import ConditionalNeRF
 from deformnet_rl.modules.pointnet import PointNetEncoder
 from deformnet_rl.modules.rendering import NeRFRenderer
+from deformnet_rl.objectives.cd_alignment import ChamferAlignmentLoss
 from deformnet_rl.objectives.dynamics_loss import DeformNetDynamicsLoss
 from deformnet_rl.objectives.nerf_loss import NeRFLoss
 from deformnet_rl.planners.advantage import RewardToGo
@@ -48,6 +50,8 @@ __all__ = [
     "make_representation",
     "make_world_model",
     "make_losses",
+    "make_representation_loss",
+    "RepresentationLoss",
     "make_planner",
     "make_policy",
     "resolve_abstain",
@@ -206,6 +210,16 @@ def validate_config(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, bool):
             raise ValueError(f"{key}: expected true or false, got {value!r}")
+    alignment = cfg.representation.cd_alignment
+    if not isinstance(alignment.weight, (int, float)) or isinstance(alignment.weight, bool) or not (
+            math.isfinite(alignment.weight) and alignment.weight >= 0):
+        raise ValueError(f"representation.cd_alignment.weight: expected a finite number >= 0, got {alignment.weight!r}")
+    if not isinstance(alignment.batch_size, int) or isinstance(alignment.batch_size, bool) or alignment.batch_size < 3:
+        raise ValueError("representation.cd_alignment.batch_size: expected an integer >= 3 (at least 3 pairs), got "
+                         f"{alignment.batch_size!r}")
+    if alignment.weight > 0 and cfg.task.metrics[0] != "chamfer_distance":
+        raise ValueError(f"representation.cd_alignment.weight={alignment.weight}: the alignment follows the particles' "
+                         f"Chamfer distance, but task {cfg.task.name} is scored by {cfg.task.metrics[0]}; set it to 0")
     if not isinstance(cfg.planning.stop_check, bool) and cfg.planning.stop_check != "auto":
         raise ValueError(f"planning.stop_check: expected true, false or auto, got {cfg.planning.stop_check!r}")
     for key in ("collect.ray.num_cpus", "collect.ray.memory_gb"):
@@ -472,6 +486,32 @@ def make_nerf_loss(cfg: DictConfig, encoder, renderer) -> NeRFLoss:
                     workspace_bounds=[list(map(float, b)) for b in cfg.env.bounds] if r.mask_background else None,
                     object_ray_fraction=r.object_ray_fraction if r.mask_background else 0.0,
                     depth_weight=r.depth_weight if r.mask_background else 0.0)
+
+
+class RepresentationLoss(nn.Module):
+    """The representation stage's losses as one module, so that one DDP wrapper averages all their gradients:
+    the NeRF loss on a batch of frames and, when given, :class:`~deformnet_rl.objectives.ChamferAlignmentLoss` on a
+    batch of stored states (``representation.cd_alignment``). Returns the NeRF loss's entries and the alignment's."""
+
+    def __init__(self, nerf_loss: NeRFLoss, alignment: ChamferAlignmentLoss | None = None):
+        super().__init__()
+        self.nerf_loss = nerf_loss
+        self.alignment = alignment
+
+    def forward(self, frames: TensorDictBase, states: TensorDictBase | None = None) -> TensorDictBase:
+        out = self.nerf_loss(frames)
+        if self.alignment is not None:
+            if states is None:
+                raise ValueError("RepresentationLoss: the CD alignment is on and needs a batch of stored states")
+            out.update(self.alignment(states))
+        return out
+
+
+def make_representation_loss(cfg: DictConfig, nerf_loss: NeRFLoss) -> RepresentationLoss:
+    """``nerf_loss`` with ``representation.cd_alignment`` beside it when its weight is above 0."""
+    weight = cfg.representation.cd_alignment.weight
+    alignment = ChamferAlignmentLoss(nerf_loss.encoder, weight=float(weight)) if weight > 0 else None
+    return RepresentationLoss(nerf_loss, alignment)
 
 
 def make_losses(cfg: DictConfig, encoder, renderer, world_model) -> tuple[NeRFLoss, DeformNetDynamicsLoss | LatentDynamicsLoss]:
