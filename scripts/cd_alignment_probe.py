@@ -10,7 +10,8 @@ rung, before any of it goes into the recipe:
     python scripts/cd_alignment_probe.py <run>/checkpoint.pt --heldout h9000.pt --updates 300 [--close-loop]
 
 It fine-tunes a copy of the run's encoder on the run's stored states (the buffer is only read) with
-``mean over pairs of (d_ij / mean d - c_ij / mean c)^2``, where ``d`` is the distance between two states' embeddings
+``mean over pairs of (d_ij / mean d - c_ij / mean c)^2`` (``deformnet_rl.objectives.ChamferAlignmentLoss``; the recipe
+adds it beside the NeRF loss as ``representation.cd_alignment``), where ``d`` is the distance between two states' embeddings
 (the standardised embedding the planner reads) and ``c`` their particles' Chamfer distance, ``--batch`` states an
 update. No NeRF loss is kept, so this measures the objective's rung only. It then reads, for the run's encoder and the
 aligned one, on the held-out trajectories: the rank correlation of embedding distance with CD over all pairs of
@@ -33,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from deformnet_recipes.deformnet.deformnet_utils import (
@@ -45,7 +47,8 @@ from deformnet_recipes.deformnet.evaluation import evaluate_policy, noop_episode
 from deformnet_recipes.deformnet.members import run_buffer, train_on_run_buffer
 from deformnet_recipes.deformnet.rungs import goal_set, heldout_states, start_costs, true_costs
 from deformnet_rl.checkpoint import load_checkpoint
-from deformnet_rl.diagnostics import encoder_diagnostics, imagined_diagnostics, pairwise_chamfer
+from deformnet_rl.diagnostics import encoder_diagnostics, imagined_diagnostics
+from deformnet_rl.objectives import ChamferAlignmentLoss
 from deformnet_rl.scoring import cost_of, cost_reduction
 
 
@@ -56,24 +59,22 @@ def stored_states(cfg, state, run_dir: Path) -> tuple[torch.Tensor, torch.Tensor
         return stored["next", "point_cloud"].clone(), stored["next", "particles"].clone()
 
 
-def align(encoder, clouds: torch.Tensor, particles: np.ndarray, updates: int, batch: int, lr: float, seed: int):
-    """A copy of ``encoder`` fine-tuned so that embedding distances are proportional to the particles' CD (module
-    docstring); each update's CD is that of its own ``batch`` states only."""
+def align(encoder, clouds: torch.Tensor, particles: torch.Tensor, updates: int, batch: int, lr: float, seed: int):
+    """A copy of ``encoder`` fine-tuned with :class:`~deformnet_rl.objectives.ChamferAlignmentLoss` alone (module
+    docstring; the loss the recipe adds beside the NeRF's as ``representation.cd_alignment``); each update's CD is
+    that of its own ``batch`` states only."""
     aligned = copy.deepcopy(encoder).train()
+    loss = ChamferAlignmentLoss(aligned)
     optim = torch.optim.Adam(aligned.parameters(), lr=lr)
     generator = torch.Generator().manual_seed(seed)
-    iu = torch.triu_indices(batch, batch, 1)
     losses = []
     for _ in tqdm(range(updates), desc="align", unit="update"):
         idx = torch.randperm(clouds.shape[0], generator=generator)[:batch]
-        embedding = aligned(clouds[idx])[0]
-        d = torch.cdist(embedding, embedding)[iu[0], iu[1]]
-        c = torch.as_tensor(pairwise_chamfer(particles[idx.numpy()], particles[idx.numpy()]), dtype=torch.float32)[iu[0], iu[1]]
-        loss = (d / d.mean().clamp_min(1e-8) - c / c.mean().clamp_min(1e-12)).pow(2).mean()
+        out = loss(TensorDict({"point_cloud": clouds[idx], "particles": particles[idx]}, [len(idx)]))
         optim.zero_grad()
-        loss.backward()
+        out["loss_cd_alignment"].backward()
         optim.step()
-        losses.append(float(loss))
+        losses.append(float(out["cd_alignment_error"]))
     return aligned.eval(), losses
 
 
@@ -158,7 +159,7 @@ def main() -> None:
     samples = args.samples if heldout.batch_size[0] >= 4 else 0
     horizon = int(cfg.planning.horizon)
     before = rungs(encoder, world_model, heldout, goals, every, horizon, samples, cfg.seed)
-    aligned, losses = align(encoder, clouds, particles.numpy(), args.updates, args.batch, args.lr, cfg.seed)
+    aligned, losses = align(encoder, clouds, particles, args.updates, args.batch, args.lr, cfg.seed)
     after = rungs(aligned, world_model, heldout, goals, every, horizon, samples, cfg.seed)
     closed = refit = None
     if args.close_loop:

@@ -656,6 +656,7 @@ def test_cd_alignment_trains_the_encoder_toward_the_stored_states_cd_and_is_logg
     the same run's without it."""
     from tensordict import TensorDict
 
+    from deformnet_recipes.deformnet.deformnet_utils import trained_models
     from deformnet_rl.objectives import ChamferAlignmentLoss
 
     extra = ["collect.rounds=0", "representation.updates=40", "representation.log_every=10", "dynamics.updates=3",
@@ -668,9 +669,10 @@ def test_cd_alignment_trains_the_encoder_toward_the_stored_states_cd_and_is_logg
         deformnet.main(cfg)
         state = load_checkpoint(out / "checkpoint.pt")
         env = deformnet.make_env(cfg, goal_split="train", seed=cfg.seed)
-        encoder = deformnet.make_representation(cfg, env)[0]
+        encoder, renderer, _ = trained_models(cfg, state, env)
         env.close()
-        encoder.load_state_dict(state["encoder"])
+        # the checkpoint's trained NeRF comes back with its encoder
+        assert all(torch.equal(v, state["renderer"][k]) for k, v in renderer.state_dict().items())
         stored = TensorDict.load_memmap(out / "buffer" / "storage")[: state["buffer_len"]]
         states = TensorDict({"point_cloud": stored["next", "point_cloud"], "particles": stored["next", "particles"]},
                             [state["buffer_len"]])

@@ -134,6 +134,7 @@ def trained_models(cfg: DictConfig, state: dict, env):
     encoder, renderer = make_representation(cfg, env)
     world_model = make_world_model(cfg, encoder, env)
     encoder.load_state_dict(state["encoder"])
+    renderer.load_state_dict(state["renderer"])
     world_model.load_state_dict(state["world_model"])
     return encoder.eval(), renderer.eval(), world_model.eval()
 
