@@ -80,3 +80,13 @@ def test_nerf_rl_trains_its_image_encoder_with_the_nerf_then_ppo_on_the_frozen_l
     again = nerf_rl.main(_nerf_rl_cfg(tmp_path, ["resume=true"]))
     assert list(again) == ["NeRF-RL", "No-op", "Random"]
     assert load_checkpoint(tmp_path / "checkpoint.pt")["progress"]["frames"] == 12
+
+
+def test_nerf_rl_refuses_deformnets_cd_alignment_before_any_work(tmp_path):
+    from deformnet_recipes.nerf_rl import nerf_rl
+
+    cfg = _nerf_rl_cfg(tmp_path)
+    cfg.representation.cd_alignment.weight = 0.001
+    with pytest.raises(SystemExit, match=r"nerf_rl: representation.cd_alignment.weight > 0 is DeformNet's option"):
+        nerf_rl.main(cfg)
+    assert not any(tmp_path.iterdir())

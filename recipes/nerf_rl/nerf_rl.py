@@ -106,6 +106,10 @@ def _train_encoder(cfg: DictConfig, env, out: Path, logger) -> tuple[MultiViewCN
 
 @hydra.main(config_path=".", config_name="nerf_rl", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
+    if OmegaConf.select(cfg, "representation.cd_alignment.weight", default=0) > 0:
+        # the alignment is a loss on DeformNet's point-cloud embedding; NeRF-RL's encoder reads images
+        raise SystemExit("nerf_rl: representation.cd_alignment.weight > 0 is DeformNet's option (a loss on its "
+                         "point-cloud encoder); NeRF-RL's image encoder trains on the NeRF loss alone, as published")
     budget, env, out, logger = start_ppo_run(cfg)
     encoder, info = _train_encoder(cfg, env, out, logger)
     features = TensorDictModule(GoalViewFeatures(encoder), in_keys=["rgb", "goal_rgb"], out_keys=["features"])
