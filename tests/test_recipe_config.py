@@ -387,6 +387,10 @@ def test_epochs_make_each_rounds_updates_follow_the_buffer_and_null_keeps_update
 
 def test_the_cd_alignment_is_off_by_default_and_refused_on_a_task_not_scored_by_cd():
     assert _compose([]).representation.cd_alignment.weight == 0
+    # Pile sets it (rules R and S, session 52), at every preset; Push, where it made the plans worse, does not
+    for preset in ("cpu", "cpu_long", "paper"):
+        assert _compose(["task=pile", f"preset={preset}"]).representation.cd_alignment.weight == 0.001
+        assert _compose(["task=push", f"preset={preset}"]).representation.cd_alignment.weight == 0
     validate_config(_compose(["task=push", "representation.cd_alignment.weight=0.001"]))
     with pytest.raises(ValueError, match=r"representation.cd_alignment.weight=0.001: the alignment follows the "
                                          r"particles' Chamfer distance, but task write is scored by soft_iou"):

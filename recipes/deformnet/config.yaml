@@ -96,8 +96,9 @@ representation:
   cd_alignment:              # an auxiliary loss beside the NeRF's (deformnet_rl.objectives.ChamferAlignmentLoss): the
                              # embedding distances of a batch of stored states made proportional to their particles'
                              # Chamfer distance, the distance the planner's objective stands in for (CD-scored tasks)
-    weight: 0.0              # its multiplier (0: off). Its encoder gradient is ~1000x the NeRF loss's at weight 1
-                             # (Push, cpu_long), so 0.001 balances them; docs/learning.md, "The CD alignment in training"
+    weight: 0.0              # its multiplier (0: off; task/pile.yaml sets 0.001, measured better at three seeds). Its
+                             # encoder gradient is ~1000x the NeRF loss's at weight 1 (Push, cpu_long), so 0.001
+                             # balances them; docs/learning.md, "The CD alignment in training"
     batch_size: 16           # stored states per update (their 120 pairs); current or next frame at random, as the NeRF's
   log_every: 50
 
