@@ -131,6 +131,14 @@ class LatentDynamicsEnsemble(nn.Module):
         """The ensemble's next embedding (the members' mean): ``(..., E), (..., A) -> (..., E)``."""
         return self.member_predictions(embedding, action).mean(0)
 
+    def predict(self, embedding: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(mean, disagreement)``: the members' mean next embedding ``(..., E)`` and their spread ``(..., 1)``,
+        the root of their summed per-dimension variance (population variance over the members; 0 for one
+        member): the length of a typical member's deviation from the mean, in embedding units."""
+        members = self.member_predictions(embedding, action)
+        spread = members.var(0, unbiased=False).sum(-1, keepdim=True).sqrt()
+        return members.mean(0), spread
+
     def open_loop(self, embedding: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Predicted embeddings after each of ``actions (B, H, A)`` from ``embedding (B, E)``: ``(B, H, E)``,
         the ensemble mean fed back at every step (as :class:`LatentDynamicsEnv` plans)."""
@@ -235,6 +243,10 @@ class LatentDynamicsEnv(ModelBasedEnvBase):
             distance of the predicted embedding to the goal's), ``"sum"`` (the reward head on the
             predicted embedding) or ``"terminal"`` (the change of the reward head's prediction, so the
             summed rewards are the final state's predicted reward minus a constant: eq. (1)).
+        disagreement_penalty (float, optional): ``lambda >= 0``; each step's reward is lowered by ``lambda``
+            times the members' disagreement on that step (:meth:`LatentDynamicsEnsemble.predict`), so the planner
+            prefers actions whose outcome the members agree on: MOPO's uncertainty penalty (Yu et al. 2020) in
+            the objective's unit. Needs ``members >= 2``. Defaults to 0 (off: the members' mean alone).
         device: defaults to ``"cpu"``.
 
     Examples:
@@ -250,14 +262,21 @@ class LatentDynamicsEnv(ModelBasedEnvBase):
     """
 
     def __init__(self, model: LatentDynamicsEnsemble, action_spec: TensorSpec, *, objective: str = "embedding_distance",
-                 device: torch.device | str = "cpu"):
+                 disagreement_penalty: float = 0.0, device: torch.device | str = "cpu"):
         if not isinstance(model, LatentDynamicsEnsemble):
             raise TypeError(f"model: expected a LatentDynamicsEnsemble, got {type(model).__name__}")
         if objective not in _OBJECTIVES:
             raise ValueError(f"objective: expected one of {_OBJECTIVES}, got {objective!r}")
+        if isinstance(disagreement_penalty, bool) or not isinstance(disagreement_penalty, (int, float)) or not (
+                math.isfinite(disagreement_penalty) and disagreement_penalty >= 0):
+            raise ValueError(f"disagreement_penalty: expected a finite number >= 0, got {disagreement_penalty!r}")
+        if disagreement_penalty > 0 and model.members < 2:
+            raise ValueError(f"disagreement_penalty={disagreement_penalty}: the penalty is the members' disagreement, "
+                             "and a 1-member model has none; use members >= 2 or a penalty of 0")
         check_action_spec(action_spec, model.action_dim)
         super().__init__(model, device=device, batch_size=torch.Size([]))
         self.objective = objective
+        self.disagreement_penalty = float(disagreement_penalty)
         latent = Composite(embedding=Unbounded((model.embedding_dim,), device=self.device),
                            goal_embedding=Unbounded((model.goal_embedding_dim,), device=self.device),
                            device=self.device)
@@ -294,17 +313,28 @@ class LatentDynamicsEnv(ModelBasedEnvBase):
         if action is None:
             raise ValueError("LatentDynamicsEnv.step: the tensordict has no 'action' entry")
         check_finite(action, "LatentDynamicsEnv.step: action")
+        nxt, reward = self.predict_step(embedding, goal, action)
+        done = torch.zeros(*tensordict.batch_size, 1, dtype=torch.bool, device=nxt.device)
+        return TensorDict({"embedding": nxt, "goal_embedding": goal, "reward": reward, "done": done,
+                           "terminated": done.clone()}, tensordict.batch_size, device=self.device)
+
+    def predict_step(self, embedding: torch.Tensor, goal: torch.Tensor, action: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(next embedding, reward)`` of one step under the objective, with the disagreement penalty."""
         model = self.world_model
-        nxt = model(embedding, action)
+        if self.disagreement_penalty > 0:
+            nxt, spread = model.predict(embedding, action)
+        else:
+            nxt, spread = model(embedding, action), None
         if self.objective == "embedding_distance":
             reward = -(nxt - goal).norm(dim=-1, keepdim=True)
         else:
             reward = model.reward(nxt, goal)
             if self.objective == "terminal":
                 reward = reward - model.reward(embedding, goal)
-        done = torch.zeros(*tensordict.batch_size, 1, dtype=torch.bool, device=nxt.device)
-        return TensorDict({"embedding": nxt, "goal_embedding": goal, "reward": reward, "done": done,
-                           "terminated": done.clone()}, tensordict.batch_size, device=self.device)
+        if spread is not None:
+            reward = reward - self.disagreement_penalty * spread
+        return nxt, reward
 
     def _set_seed(self, seed: int | None) -> None:  # deterministic model: nothing to seed
         return None
@@ -322,7 +352,8 @@ class LatentMPCPolicy(TensorDictModuleBase):
     The stop gate is :class:`~deformnet_rl.planners.DeformNetMPCPolicy`'s, on this model: with ``stop_margin`` it
     writes ``predicted_gain`` ``(*batch, 1)``, the chosen action's predicted gain under the planner env's objective
     (embedding distance: ``|e_t - g| - |f(e_t, a) - g|`` with ``f`` the ensemble's mean next embedding; ``"sum"``
-    and ``"terminal"``: ``r(f(e_t, a), g) - r(e_t, g)`` of the reward head), and ``stop = predicted_gain <=
+    and ``"terminal"``: ``r(f(e_t, a), g) - r(e_t, g)`` of the reward head; minus the env's disagreement penalty
+    on that step, the gain the planner maximised), and ``stop = predicted_gain <=
     stop_margin`` (``-inf`` logs the gain and never stops); with ``stop_check`` also ``predicted_gain_check``, the
     other head's gain, and ``stop`` when either is ``<=`` its margin (0 for the check). The model is deterministic,
     so the gain is one evaluation, with no prior samples to average.
@@ -370,13 +401,22 @@ class LatentMPCPolicy(TensorDictModuleBase):
     def predicted_gain(self, embedding: torch.Tensor, goal: torch.Tensor, action: torch.Tensor, *,
                        objective: str | None = None) -> torch.Tensor:
         """``(*batch, 1)``: how much closer to ``goal`` the model predicts ``action`` brings ``embedding``, under
-        ``objective`` (default: the planner env's; see the class docstring)."""
-        model = self.planner.env.world_model
-        objective = self.planner.env.objective if objective is None else objective
-        after = model(embedding, action)
+        ``objective`` (default: the planner env's, less its disagreement penalty; another objective, the check's,
+        is not penalised: the penalty is in the planner's unit; see the class docstring)."""
+        env = self.planner.env
+        model = env.world_model
+        penalised = objective is None or objective == env.objective
+        objective = env.objective if objective is None else objective
+        if penalised and env.disagreement_penalty > 0:
+            after, spread = model.predict(embedding, action)
+            penalty = env.disagreement_penalty * spread
+        else:
+            after, penalty = model(embedding, action), 0.0
         if objective == "embedding_distance":
-            return (embedding - goal).norm(dim=-1, keepdim=True) - (after - goal).norm(dim=-1, keepdim=True)
-        return model.reward(after, goal) - model.reward(embedding, goal)
+            gain = (embedding - goal).norm(dim=-1, keepdim=True) - (after - goal).norm(dim=-1, keepdim=True)
+        else:
+            gain = model.reward(after, goal) - model.reward(embedding, goal)
+        return gain - penalty
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         with torch.no_grad():

@@ -257,3 +257,85 @@ def test_mpc_policy_stop_gate_writes_the_models_gains_and_stops_when_either_head
         LatentMPCPolicy(encoder, ICEMPlanner(env, 1, 8, 128, 12, seed=0), stop_check=True)
     with pytest.raises(ValueError, match="stop_margin: expected a float"):
         LatentMPCPolicy(encoder, ICEMPlanner(env, 1, 8, 128, 12, seed=0), stop_margin=float("nan"))
+
+
+def test_predict_gives_the_members_mean_and_their_spread():
+    model = _model(members=3)
+    e, a = torch.randn(4, E), torch.rand(4, A)
+    members = model.member_predictions(e, a)
+    mean, spread = model.predict(e, a)
+    torch.testing.assert_close(mean, model(e, a))
+    expected = ((members - members.mean(0)) ** 2).mean(0).sum(-1, keepdim=True).sqrt()
+    torch.testing.assert_close(spread, expected)
+    assert spread.shape == (4, 1) and (spread > 0).all()  # differently initialised members disagree
+    single_mean, single_spread = _model(members=1).predict(e, a)
+    assert single_mean.shape == (4, E) and (single_spread == 0).all()
+
+
+@pytest.mark.parametrize("objective", ["embedding_distance", "sum", "terminal"])
+def test_disagreement_penalty_lowers_each_reward_and_the_gates_gain_by_lambda_times_the_spread(objective):
+    from tensordict.nn import TensorDictModule
+
+    model = _model()
+    spec = Bounded(-1.0, 1.0, shape=(A,))
+    plain, penalised = LatentDynamicsEnv(model, spec, objective=objective), LatentDynamicsEnv(
+        model, spec, objective=objective, disagreement_penalty=2.5)
+    td = _latent((3,)).set("action", torch.rand(3, A))
+    out = {name: env.step(env.reset(td.clone()).set("action", td["action"]))["next"]
+           for name, env in (("plain", plain), ("penalised", penalised))}
+    _, spread = model.predict(td["embedding"], td["action"])
+    torch.testing.assert_close(out["penalised"]["embedding"], out["plain"]["embedding"])
+    torch.testing.assert_close(out["penalised"]["reward"], out["plain"]["reward"] - 2.5 * spread)
+    # the gate reads the gain the planner maximised; the check (the other head, another unit) is not penalised
+    encoder = TensorDictModule(lambda x: x, in_keys=["observation"], out_keys=["embedding"])
+    policies = {name: LatentMPCPolicy(encoder, ICEMPlanner(env, 1, 2, 16, 4, seed=0), stop_margin=float("-inf"),
+                                      stop_check=True) for name, env in (("plain", plain), ("penalised", penalised))}
+    e, g, a = td["embedding"][0], td["goal_embedding"][0], td["action"][0]
+    gains = {name: (p.predicted_gain(e, g, a), p.predicted_gain(e, g, a, objective="sum" if objective ==
+                                                               "embedding_distance" else "embedding_distance"))
+             for name, p in policies.items()}
+    torch.testing.assert_close(gains["penalised"][0], gains["plain"][0] - 2.5 * spread[0])
+    torch.testing.assert_close(gains["penalised"][1], gains["plain"][1])
+
+
+def test_disagreement_penalty_steers_the_planner_to_actions_the_members_agree_on():
+    """Members fitted on a <= 0 only agree there and extrapolate apart beyond; a goal beyond the data draws the
+    plain planner out of it, the penalised one less far: its action's disagreement is lower."""
+    torch.manual_seed(0)
+    model = _model(members=4, action_frequencies=0)
+    loss_fn = LatentDynamicsLoss(model)
+    optim = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(300):
+        e, a = torch.randn(64, 1, E), -torch.rand(64, 1, A)
+        nxt = e + 0.5 * a.repeat(1, 1, E // A)
+        batch = TensorDict({"embedding": e, "action": a, "goal_embedding": nxt,
+                            "next": {"embedding": nxt, "reward": torch.zeros(64, 1, 1)}}, [64, 1])
+        losses = loss_fn(batch)
+        optim.zero_grad()
+        losses["loss_embedding"].backward()
+        optim.step()
+    spec = Bounded(-1.0, 1.0, shape=(A,))
+    latent = TensorDict(embedding=torch.zeros(E), goal_embedding=0.5 * torch.tensor([0.9, 0.9]).repeat(E // A),
+                        batch_size=[])
+    chosen = {}
+    for penalty in (0.0, 50.0):
+        planner = ICEMPlanner(LatentDynamicsEnv(model, spec, disagreement_penalty=penalty), 1, 8, 128, 12, seed=0)
+        torch.manual_seed(0)
+        chosen[penalty] = planner(latent.clone())["action"]
+    spread = {penalty: float(model.predict(latent["embedding"], action)[1]) for penalty, action in chosen.items()}
+    in_data = float(model.predict(latent["embedding"], torch.tensor([-0.2, -0.2]))[1])
+    assert spread[0.0] > 2 * in_data, (spread, in_data)  # the plain planner leaves the data
+    assert spread[50.0] < 0.5 * spread[0.0], (spread, chosen)
+
+
+@pytest.mark.parametrize("penalty, match", [(-1.0, "finite number >= 0"), (float("nan"), "finite number >= 0"),
+                                            (True, "finite number >= 0"), ("1", "finite number >= 0")])
+def test_disagreement_penalty_rejects_bad_values(penalty, match):
+    with pytest.raises(ValueError, match=match):
+        LatentDynamicsEnv(_model(), Bounded(-1.0, 1.0, shape=(A,)), disagreement_penalty=penalty)
+
+
+def test_disagreement_penalty_needs_two_members():
+    with pytest.raises(ValueError, match="a 1-member model has none"):
+        LatentDynamicsEnv(_model(members=1), Bounded(-1.0, 1.0, shape=(A,)), disagreement_penalty=1.0)
+    LatentDynamicsEnv(_model(members=1), Bounded(-1.0, 1.0, shape=(A,)), disagreement_penalty=0.0)  # off: fine

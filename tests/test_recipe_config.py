@@ -81,6 +81,10 @@ def test_added_key_is_rejected_by_validation():
         ("representation.cd_alignment.weight=nan", r"representation.cd_alignment.weight: expected a finite number"),
         ("representation.cd_alignment.batch_size=2", r"representation.cd_alignment.batch_size: expected an integer "
                                                      r">= 3 \(at least 3 pairs\), got 2"),
+        ("planning.disagreement_penalty=-1", r"planning.disagreement_penalty: expected a finite number >= 0, got -1"),
+        ("planning.disagreement_penalty=inf", r"planning.disagreement_penalty: expected a finite number >= 0, got inf"),
+        ("planning.disagreement_penalty=1", r"planning.disagreement_penalty=1: the penalty is the disagreement of "
+                                            r"NeRF-dy's ensemble members, so it needs dynamics.model=ensemble"),
     ],
 )
 def test_bad_values_are_named(override, message):
@@ -399,3 +403,25 @@ def test_the_cd_alignment_is_off_by_default_and_refused_on_a_task_not_scored_by_
     cfg = OmegaConf.to_container(_compose(["task=synthetic_poke"]), resolve=True)
     cfg["representation"].pop("cd_alignment")
     assert checkpoint_config({"config": cfg}).representation.cd_alignment.weight == 0
+
+
+def test_the_disagreement_penalty_is_off_by_default_and_needs_an_ensemble_of_two():
+    assert _compose([]).planning.disagreement_penalty == 0
+    cfg = _compose(["dynamics.model=ensemble", "planning.disagreement_penalty=1.5"])
+    validate_config(cfg)
+    # the recipe's planner plans with it
+    from torchrl.data import Bounded
+
+    from deformnet_recipes.deformnet.deformnet_utils import make_planner
+    from deformnet_rl.latent_dynamics import LatentDynamicsEnsemble
+
+    model = LatentDynamicsEnsemble(6, 3, members=2, hidden_dim=8, depth=1)
+    assert make_planner(cfg, model, Bounded(-1.0, 1.0, shape=(3,))).env.disagreement_penalty == 1.5
+    with pytest.raises(ValueError, match=r"needs dynamics.model=ensemble with dynamics.ensemble.members >= 2 \(got "
+                                         r"dynamics.model=ensemble, members=1\)"):
+        validate_config(_compose(["dynamics.model=ensemble", "dynamics.ensemble.members=1",
+                                  "planning.disagreement_penalty=1.5"]))
+    # a checkpoint written before the option plans without it
+    cfg = OmegaConf.to_container(_compose(["task=synthetic_poke"]), resolve=True)
+    cfg["planning"].pop("disagreement_penalty")
+    assert checkpoint_config({"config": cfg}).planning.disagreement_penalty == 0

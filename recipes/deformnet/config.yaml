@@ -151,6 +151,10 @@ planning:
   particles: 1               # rollouts of each candidate through the stochastic RSSM, averaged (PETS's
                              # particles; ICEMPlanner's num_particles): a candidate whose outcome the model is
                              # unsure of scores lower
+  # dynamics.model=ensemble only: each imagined step's reward less this times the members' disagreement on it (the root
+  # of their summed variance; MOPO's uncertainty penalty, LatentDynamicsEnv), and the stop gate's gain with it, so the
+  # planner keeps to actions the members agree on. 0: off (the members' mean alone)
+  disagreement_penalty: 0.0
   seed: null                 # the planner's generator seed (null: the run's seed); vary it to see the closed loop's spread on one model
   # embedding_distance: -|e^ - e_g| summed over the plan (measured best here, README "Does it learn?") |
   # sum: summed reward-head predictions | terminal: the reward head's cost of the final state (eq. 1) |

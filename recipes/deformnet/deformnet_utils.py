@@ -221,6 +221,13 @@ def validate_config(cfg: DictConfig) -> None:
     if alignment.weight > 0 and cfg.task.metrics[0] != "chamfer_distance":
         raise ValueError(f"representation.cd_alignment.weight={alignment.weight}: the alignment follows the particles' "
                          f"Chamfer distance, but task {cfg.task.name} is scored by {cfg.task.metrics[0]}; set it to 0")
+    penalty = cfg.planning.disagreement_penalty
+    if not isinstance(penalty, (int, float)) or isinstance(penalty, bool) or not (math.isfinite(penalty) and penalty >= 0):
+        raise ValueError(f"planning.disagreement_penalty: expected a finite number >= 0, got {penalty!r}")
+    if penalty > 0 and (cfg.dynamics.model != "ensemble" or cfg.dynamics.ensemble.members < 2):
+        raise ValueError(f"planning.disagreement_penalty={penalty}: the penalty is the disagreement of NeRF-dy's ensemble "
+                         f"members, so it needs dynamics.model=ensemble with dynamics.ensemble.members >= 2 (got "
+                         f"dynamics.model={cfg.dynamics.model}, members={cfg.dynamics.ensemble.members}); set it to 0")
     if not isinstance(cfg.planning.stop_check, bool) and cfg.planning.stop_check != "auto":
         raise ValueError(f"planning.stop_check: expected true, false or auto, got {cfg.planning.stop_check!r}")
     for key in ("collect.ray.num_cpus", "collect.ray.memory_gb"):
@@ -538,7 +545,8 @@ def make_planner(cfg: DictConfig, world_model: DeformNetWorldModel | LatentDynam
         latent_env = DeformNetEnsembleLatentEnv(world_model, action_spec.clone(), device=cfg.device,
                                                 objective=p.objective, reduce=reduce)
     elif isinstance(world_model, LatentDynamicsEnsemble):
-        latent_env = LatentDynamicsEnv(world_model, action_spec.clone(), device=cfg.device, objective=p.objective)
+        latent_env = LatentDynamicsEnv(world_model, action_spec.clone(), device=cfg.device, objective=p.objective,
+                                       disagreement_penalty=p.disagreement_penalty)
     else:
         latent_env = DeformNetLatentEnv(world_model, action_spec.clone(), device=cfg.device, objective=p.objective)
     if cfg.planner == "icem":
