@@ -167,14 +167,15 @@ def test_latent_env_rejects_bad_input():
         LatentDynamicsEnv(model, Bounded(-1.0, 1.0, shape=(3,)))
 
 
-def _trained_on_linear_system():
-    """An ensemble fitted to e' = e + 0.5 [a, a, a]: the goal e + 0.5 [a*, a*, a*] asks for a*."""
+def _trained_on_linear_system(members=3, low=-1.0, high=1.0):
+    """An ensemble fitted to e' = e + 0.5 [a, a, a] with a uniform in [low, high]^A: the goal e + 0.5 [a*, a*, a*]
+    asks for a*."""
     torch.manual_seed(0)
-    model = _model(action_frequencies=0)
+    model = _model(members=members, action_frequencies=0)
     loss_fn = LatentDynamicsLoss(model)
     optim = torch.optim.Adam(model.parameters(), lr=3e-3)
     for _ in range(300):
-        e, a = torch.randn(64, 1, E), torch.rand(64, 1, A) * 2 - 1
+        e, a = torch.randn(64, 1, E), low + (high - low) * torch.rand(64, 1, A)
         nxt = e + 0.5 * a.repeat(1, 1, E // A)
         batch = TensorDict({"embedding": e, "action": a, "goal_embedding": nxt,
                             "next": {"embedding": nxt, "reward": torch.zeros(64, 1, 1)}}, [64, 1])
@@ -301,19 +302,7 @@ def test_disagreement_penalty_lowers_each_reward_and_the_gates_gain_by_lambda_ti
 def test_disagreement_penalty_steers_the_planner_to_actions_the_members_agree_on():
     """Members fitted on a <= 0 only agree there and extrapolate apart beyond; a goal beyond the data draws the
     plain planner out of it, the penalised one less far: its action's disagreement is lower."""
-    torch.manual_seed(0)
-    model = _model(members=4, action_frequencies=0)
-    loss_fn = LatentDynamicsLoss(model)
-    optim = torch.optim.Adam(model.parameters(), lr=3e-3)
-    for _ in range(300):
-        e, a = torch.randn(64, 1, E), -torch.rand(64, 1, A)
-        nxt = e + 0.5 * a.repeat(1, 1, E // A)
-        batch = TensorDict({"embedding": e, "action": a, "goal_embedding": nxt,
-                            "next": {"embedding": nxt, "reward": torch.zeros(64, 1, 1)}}, [64, 1])
-        losses = loss_fn(batch)
-        optim.zero_grad()
-        losses["loss_embedding"].backward()
-        optim.step()
+    model = _trained_on_linear_system(members=4, low=-1.0, high=0.0)
     spec = Bounded(-1.0, 1.0, shape=(A,))
     latent = TensorDict(embedding=torch.zeros(E), goal_embedding=0.5 * torch.tensor([0.9, 0.9]).repeat(E // A),
                         batch_size=[])
