@@ -405,18 +405,16 @@ class LatentMPCPolicy(TensorDictModuleBase):
         is not penalised: the penalty is in the planner's unit; see the class docstring)."""
         env = self.planner.env
         model = env.world_model
-        penalised = objective is None or objective == env.objective
-        objective = env.objective if objective is None else objective
-        if penalised and env.disagreement_penalty > 0:
-            after, spread = model.predict(embedding, action)
-            penalty = env.disagreement_penalty * spread
-        else:
-            after, penalty = model(embedding, action), 0.0
+        if objective is None or objective == env.objective:
+            # the planner's own step reward (penalised as it planned), turned into a gain over staying
+            _, reward = env.predict_step(embedding, goal, action)
+            if env.objective == "embedding_distance":
+                return reward + (embedding - goal).norm(dim=-1, keepdim=True)
+            return reward if env.objective == "terminal" else reward - model.reward(embedding, goal)
+        after = model(embedding, action)
         if objective == "embedding_distance":
-            gain = (embedding - goal).norm(dim=-1, keepdim=True) - (after - goal).norm(dim=-1, keepdim=True)
-        else:
-            gain = model.reward(after, goal) - model.reward(embedding, goal)
-        return gain - penalty
+            return (embedding - goal).norm(dim=-1, keepdim=True) - (after - goal).norm(dim=-1, keepdim=True)
+        return model.reward(after, goal) - model.reward(embedding, goal)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         with torch.no_grad():
