@@ -197,8 +197,10 @@ def test_one_step_model_scores_each_candidate_as_a_step_would_and_restores_the_s
     np.testing.assert_array_equal(pinch.sim.particle_positions(), obs["particles"])  # the state is restored
     # the far, open, high pinch barely touches the cube; the central one deforms it: different costs
     assert abs(float(reward[0] - reward[1])) > 1e-4
+    assert pinch.current_cost() == pytest.approx(info["chamfer_distance"], abs=1e-6)  # the start state's cost
     _, r, _, _, _ = pinch.step(CENTRAL_PINCH)
     assert float(reward[0]) == pytest.approx(r, abs=1e-6)  # what the env's step scores (reruns agree to 6e-8 m)
+    assert pinch.current_cost() == pytest.approx(-r, abs=1e-6)
     with pytest.raises(ValueError, match="non-finite"):
         model(observation, torch.full((2, 5), float("nan")))
     with pytest.raises(ValueError, match=r"expected \(\.\.\., 5\)"):

@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_module
@@ -808,6 +809,48 @@ def test_stop_check_auto_keeps_the_check_unless_the_train_goals_end_lower_withou
     with pytest.raises(ValueError, match="planning.stop_check=auto chooses the check of the stop gate"):
         evaluation.choose_stop_check(_cfg(tmp_path / "unit", ["planning.stop_check=auto", "planning.stop_margin=null"]),
                                      encoder, model, env=env)
+
+
+@pytest.mark.parametrize("dynamics", ["rssm", "ensemble"])
+def test_chosen_action_script_scores_the_planners_action_and_random_ones_on_the_true_step(tmp_path, dynamics):
+    """scripts/chosen_action.py: the run's own policy, gate open, on the run's own episodes; per decision the chosen
+    action first, then the random ones, each with the model's predicted gain and the true gain of the step, the
+    chosen one's being what the episode then did."""
+    deformnet.main(_cfg(tmp_path, ["collect.rounds=0", "diagnostics.planner_episodes=0", "evaluation.compare_oracle=false",
+                                   f"dynamics.model={dynamics}", "dynamics.ensemble.members=2"]))
+    command = [sys.executable, "scripts/chosen_action.py", str(tmp_path / "checkpoint.pt"), "--episodes", "2",
+               "--candidates", "3"]
+    done = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    assert "| first | 2 |" in done.stdout and f"dynamics {dynamics}" in done.stdout
+    out = json.loads((tmp_path / "chosen_action" / "test.json").read_text())
+    methods = json.loads((tmp_path / "metrics.json").read_text())["methods"]
+    run = methods["DeformNet" if dynamics == "rssm" else "NeRF-dy (ensemble of 2)"]["episodes"]
+    assert out["noop"] == [ep["start_chamfer_distance"] for ep in run[:2]]  # the run's own episodes
+    for ep, records in zip(out["episodes"], out["records"], strict=True):
+        cost = np.asarray(ep["per_step"]["chamfer_distance"])
+        assert len(records) == len(ep["predicted_gain"]) == ep["steps"]  # the gate is open: one record per step
+        for k, r in enumerate(records):
+            assert len(r["true"]) == len(r["predicted"]) == len(r["actions"]) == 4
+            assert r["actions"][0] == pytest.approx(ep["actions"][k], abs=1e-6)  # the chosen action comes first
+            # its true gain is what the step then did, over the episode's No-op cost
+            assert r["true"][0] == pytest.approx((cost[k] - cost[k + 1]) / cost[0], abs=1e-4)
+            assert r["cost"] == pytest.approx(cost[k], rel=1e-4)
+            assert all(-1 <= a <= 1 for action in r["actions"][1:] for a in action)
+    for s in out["summary"].values():  # a group with no decisions (the gate's, when it stops every first) has no rows
+        assert s["decisions"] == 0 or (0 <= s["chosen_predicted_percentile"] <= 1 and 0 <= s["chosen_true_percentile"] <= 1)
+    assert out["summary"]["all"]["decisions"] == sum(ep["steps"] for ep in out["episodes"])
+    if dynamics == "ensemble":
+        return
+    for bad, message in ((["--candidates", "1"], "--candidates: expected at least 2, got 1"),
+                         (["--episodes", "0"], "--episodes: expected a positive integer, got 0"),
+                         (["--override", "planning.stop_margin=1"], "expected planning.KEY=VALUE"),
+                         (["--override", "planning.nope=1"], "the run's config has no planning.nope")):
+        refused = subprocess.run([*command[:3], *bad], capture_output=True, text=True, cwd=ROOT)
+        assert refused.returncode != 0 and message in refused.stderr and "Traceback" not in refused.stderr
+    missing = subprocess.run([sys.executable, "scripts/chosen_action.py", str(tmp_path / "none.pt")],
+                             capture_output=True, text=True, cwd=ROOT)
+    assert missing.returncode != 0 and "no checkpoint at" in missing.stderr
 
 
 def test_dynamics_swap_script_closes_the_loop_with_the_mlp_ensemble_on_the_runs_encoder(tmp_path):

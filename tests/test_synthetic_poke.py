@@ -60,3 +60,28 @@ def test_bad_actions_are_named(env, action, message):
     env.reset(seed=0)
     with pytest.raises(ValueError, match=message):
         env.step(np.asarray(action, dtype=np.float32))
+
+
+def test_one_step_model_scores_pokes_from_the_current_state_as_a_step_would_and_leaves_it():
+    env = gym.make("DeformNet/SyntheticPoke-v0", num_views=2, resolution=8).unwrapped
+    with pytest.raises(RuntimeError, match="no episode"):
+        env.one_step_model()
+    with pytest.raises(RuntimeError, match="no episode"):
+        env.current_cost()
+    env.reset(seed=0)
+    env.step(np.array([0.4, 0.1], dtype=np.float32))  # not the start state: the model must read the current one
+    before = env._particles.copy()
+    model = env.one_step_model()
+    actions = torch.tensor([[0.0, 0.0], [-0.6, 0.5]])
+    observation = torch.zeros(2, 3)
+    out, reward = model(observation, actions)
+    assert out is observation and reward.shape == (2, 1) and model.calls == 2
+    np.testing.assert_array_equal(env._particles, before)  # the env is left as it was
+    assert env.current_cost() == pytest.approx(env.goal_cost(before, env._goal_name))
+    assert abs(float(reward[0] - reward[1])) > 1e-5  # two pokes, two costs
+    _, r, *_ = env.step(actions[1].numpy())
+    assert float(reward[1]) == pytest.approx(r, abs=1e-6) and env.current_cost() == pytest.approx(-r, abs=1e-6)
+    with pytest.raises(ValueError, match="non-finite"):
+        model(observation, torch.full((2, 2), float("nan")))
+    with pytest.raises(ValueError, match=r"expected \(\.\.\., 2\)"):
+        model(observation, torch.zeros(2, 3))

@@ -270,6 +270,12 @@ class DeformableEnv(gym.Env):
         """The true simulator as a one-step model for planners: see :class:`SimulatorStepModel`."""
         return SimulatorStepModel(self)
 
+    def current_cost(self) -> float:
+        """The task's cost (the negative reward) of the simulator's current state against the episode's goal."""
+        if self.goal is None:
+            raise RuntimeError("current_cost: the env has no episode (call reset() first)")
+        return self._cost(self.sim.particle_positions())
+
     # -- internals ------------------------------------------------------------------------------------
     def _check_action(self, action) -> np.ndarray:
         if isinstance(action, torch.Tensor):

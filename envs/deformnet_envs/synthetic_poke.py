@@ -84,6 +84,31 @@ class SyntheticPokeDynamics(nn.Module):
         return torch.cat([nxt.reshape(*batch, P * 3), observation[..., P * 3:]], dim=-1), -cd[..., None]
 
 
+class _CurrentStateModel(nn.Module):
+    """:meth:`SyntheticPokeEnv.one_step_model`: each poke run from the env's state at the call, scored as the env's
+    step scores it (the same float64 poke and metric, so it agrees with ``step`` to float32 precision; the batched
+    :class:`SyntheticPokeDynamics` differs from it by about 2e-6 m)."""
+
+    max_horizon = 1
+
+    def __init__(self, env: SyntheticPokeEnv):
+        super().__init__()
+        self._env = env
+        self.calls = 0
+
+    @torch.no_grad()
+    def forward(self, observation: torch.Tensor, action: torch.Tensor):
+        env = self._env
+        if action.ndim < 1 or action.shape[-1] != 2:
+            raise ValueError(f"one_step_model: action: expected (..., 2), got {tuple(action.shape)}")
+        if not torch.isfinite(action).all():
+            raise ValueError("one_step_model: action: non-finite entries (NaN/inf)")
+        flat = action.detach().reshape(-1, 2).cpu().double().numpy().clip(-1.0, 1.0)
+        costs = [env.goal_cost(env._poke(env._particles, a), env._goal_name) for a in flat]
+        self.calls += len(flat)
+        return observation, -torch.tensor(costs, dtype=torch.float32).reshape(*action.shape[:-1], 1).to(action.device)
+
+
 class SyntheticPokeEnv(gym.Env):
     """Analytic poke on a particle slab (see the module docstring).
 
@@ -162,6 +187,21 @@ class SyntheticPokeEnv(gym.Env):
     def oracle_dynamics(self) -> nn.Module:
         """The true task as a batched, differentiable model for planners: see :class:`SyntheticPokeDynamics`."""
         return SyntheticPokeDynamics(len(self._initial))
+
+    def one_step_model(self) -> nn.Module:
+        """The true poke from the **current** state, with the interface of
+        :meth:`deformnet_envs.env.DeformableEnv.one_step_model`: ``forward(observation (N, n), action (N, 2)) ->
+        (observation, reward (N, 1))``, the reward ``-cost`` after each poke against the episode's goal; the
+        observation is passed through unread (the state is the env's) and the env is left as it was."""
+        if self._goal is None:
+            raise RuntimeError("one_step_model: the env has no episode (call reset() first)")
+        return _CurrentStateModel(self)
+
+    def current_cost(self) -> float:
+        """The task's cost (Chamfer distance, metres) of the current state against the episode's goal."""
+        if self._goal is None:
+            raise RuntimeError("current_cost: the env has no episode (call reset() first)")
+        return self.goal_cost(self._particles, self._goal_name)
 
     def _make_goal(self, script):
         particles = self._initial.copy()
