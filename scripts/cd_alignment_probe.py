@@ -39,6 +39,7 @@ from tqdm.auto import tqdm
 
 from deformnet_recipes.deformnet.deformnet_utils import (
     checkpoint_config,
+    episode_options,
     make_env,
     make_policy,
     trained_models,
@@ -102,7 +103,8 @@ def close_loop(cfg, state, checkpoint: Path, aligned, renderer, episodes: int | 
     aligned.eval()
     policy = make_policy(cfg, aligned, model, env)
     episodes = episodes or cfg.evaluation.episodes
-    rows, _ = evaluate_policy(env, policy, episodes, cfg.env.max_steps, seed=cfg.seed + 1000, desc="evaluate (test)")
+    rows, _ = evaluate_policy(env, policy, episodes, cfg.env.max_steps, seed=cfg.seed + 1000, desc="evaluate (test)",
+                              options=episode_options(cfg, env, "test"))
     env.close()
     metrics = list(cfg.task.metrics)
     noop = [cost_of(ep, metrics)[1] for ep in noop_episodes(rows)]

@@ -33,12 +33,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 from scipy.stats import spearmanr
 from tensordict.nn import TensorDictModuleBase
 
 from deformnet_recipes.deformnet.deformnet_utils import (
     checkpoint_config,
+    episode_options,
+    gate_opened_config,
     make_env,
     make_policy,
     trained_models,
@@ -168,21 +169,18 @@ def main() -> None:
     if cfg.env.backend != "genesis":
         raise SystemExit(f"{args.checkpoint}: env.backend={cfg.env.backend}; this script runs candidates from the "
                          "simulator's saved state, which only the Genesis tasks and SyntheticPoke offer")
-    for item in args.override:
-        key, eq, _ = item.partition("=")
-        if not eq or not key.startswith("planning.") or key in ("planning.stop_margin", "planning.stop_check"):
-            raise SystemExit(f"--override {item!r}: expected planning.KEY=VALUE (the gate's keys are the script's own)")
-        if OmegaConf.select(cfg, key, default="__missing__") == "__missing__":
-            raise SystemExit(f"--override {item!r}: the run's config has no {key}")
+    try:
+        opened = gate_opened_config(cfg, args.override)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     seed = cfg.seed + 1000
     env = make_env(cfg, goal_split=args.split, seed=seed)
     encoder, _, world_model = trained_models(cfg, state, env)
-    opened = OmegaConf.merge(cfg, OmegaConf.from_dotlist(args.override),
-                             {"planning": {"stop_margin": float("-inf"), "stop_check": True, "abstain": False}})
     policy = ProbedPolicy(make_policy(opened, encoder, world_model, env), unwrapped_env(env), args.candidates,
                           seed=cfg.seed + 77)
     episodes = args.episodes or cfg.evaluation.episodes
-    rows, _ = evaluate_policy(env, policy, episodes, cfg.env.max_steps, seed=seed, desc=f"probe ({args.split})")
+    rows, _ = evaluate_policy(env, policy, episodes, cfg.env.max_steps, seed=seed, desc=f"probe ({args.split})",
+                              options=episode_options(cfg, env, args.split))
     env.close()
     metrics = list(cfg.task.metrics)
     noop = [cost_of(ep, metrics)[1] for ep in noop_episodes(rows)]

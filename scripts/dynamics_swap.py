@@ -27,6 +27,8 @@ from omegaconf import OmegaConf
 
 from deformnet_recipes.deformnet.deformnet_utils import (
     checkpoint_config,
+    episode_options,
+    gate_opened_config,
     make_env,
     make_policy,
     trained_models,
@@ -45,10 +47,6 @@ def main() -> None:
     parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                         help="a planning.* key of the run's config to change (repeatable), e.g. planning.optim_steps=1")
     args = parser.parse_args()
-    for item in args.override:
-        key, eq, _ = item.partition("=")
-        if not eq or not key.startswith("planning.") or key in ("planning.stop_margin", "planning.stop_check"):
-            raise SystemExit(f"--override {item!r}: expected planning.KEY=VALUE (the gate's keys are the script's own)")
     if not args.checkpoint.is_file():
         raise SystemExit(f"dynamics_swap: no checkpoint at {args.checkpoint}")
     if args.episodes is not None and args.episodes < 1:
@@ -58,20 +56,20 @@ def main() -> None:
     if cfg.dynamics.model != "rssm":
         raise SystemExit(f"{args.checkpoint}: dynamics.model={cfg.dynamics.model}; this script swaps an RSSM run's "
                          "dynamics for NeRF-dy's ensemble")
+    try:
+        opened = gate_opened_config(cfg, args.override)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     env = make_env(cfg, goal_split=args.split, seed=cfg.seed + 1000)
     encoder, renderer, _ = trained_models(cfg, state, env)
     model = nerf_dy_model(cfg, state, args.checkpoint, encoder, renderer, env)
     encoder.eval()
-    for item in args.override:
-        key = item.partition("=")[0]
-        if OmegaConf.select(cfg, key, default="__missing__") == "__missing__":
-            raise SystemExit(f"--override {item!r}: the run's config has no {key}")
-    swapped = OmegaConf.merge(cfg, OmegaConf.from_dotlist(args.override), {"dynamics": {"model": "ensemble"}, "planning": {
-        "stop_margin": float("-inf"), "stop_check": True, "abstain": False}})
+    swapped = OmegaConf.merge(opened, {"dynamics": {"model": "ensemble"}})
     policy = make_policy(swapped, encoder, model, env)
     episodes = args.episodes or cfg.evaluation.episodes
     seed = cfg.seed + 1000
-    rows, _ = evaluate_policy(env, policy, episodes, cfg.env.max_steps, seed=seed, desc=f"evaluate ({args.split})")
+    rows, _ = evaluate_policy(env, policy, episodes, cfg.env.max_steps, seed=seed, desc=f"evaluate ({args.split})",
+                              options=episode_options(cfg, env, args.split))
     env.close()
     metrics = list(cfg.task.metrics)
     noop = [cost_of(ep, metrics)[1] for ep in noop_episodes(rows)]

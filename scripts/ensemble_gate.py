@@ -44,6 +44,7 @@ from tensordict import TensorDict
 
 from deformnet_recipes.deformnet.deformnet_utils import (
     checkpoint_config,
+    episode_options,
     make_env,
     make_planner,
     make_policy,
@@ -195,7 +196,8 @@ def main() -> None:
         policy = MemberGains(make_policy(cfg, encoder, world_model, env, rungs=state.get("diagnostics")), members)
     episodes = args.episodes or cfg.evaluation.episodes
     seed = cfg.seed + 1000
-    rows, _ = evaluate_policy(env, policy, episodes, cfg.env.max_steps, seed=seed, desc=f"evaluate ({args.split})")
+    rows, _ = evaluate_policy(env, policy, episodes, cfg.env.max_steps, seed=seed, desc=f"evaluate ({args.split})",
+                              options=episode_options(cfg, env, args.split))
     if len(policy.records) != sum(len(r["predicted_gain"]) for r in rows):
         raise RuntimeError(f"{len(policy.records)} member records for "
                            f"{sum(len(r['predicted_gain']) for r in rows)} logged decisions")

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_module
+from omegaconf import OmegaConf
 from torchrl.envs import Transform
 
 from deformnet_recipes.deformnet import deformnet
@@ -396,6 +397,32 @@ def test_a_worker_that_dies_mid_collection_is_an_error_and_what_was_stored_is_ch
                 parallel=(2, functools.partial(_dying_worker_env, cfg, 2 * steps + 1), None, 0, cfg))
     assert saves, "nothing was checkpointed before the error"
     assert 0 < progress["collected"] < 8 and len(sequences) == progress["collected"] * steps  # whole trajectories
+
+
+def test_evaluation_cycles_the_splits_goals_and_pairs_every_method_on_them(tmp_path):
+    """evaluation.goal_order=cycle: episode i starts on goal i mod G of the split (drawn goals at the recipe's
+    seeds put nearly every episode on one goal); every policy gets the same goal and start at each seed."""
+    from deformnet_recipes.deformnet.deformnet_utils import episode_options, make_env, unwrapped_env
+    from deformnet_recipes.deformnet.evaluation import evaluate_policy
+
+    cfg = _cfg(tmp_path)
+    env = make_env(cfg, goal_split="test")
+    raw = unwrapped_env(env)
+    names = raw.split_goal_names("test")
+    options = episode_options(cfg, env, "test")
+    assert options == [{"goal": name} for name in names] and len(names) == 2
+    start = {name: raw.goal_cost(raw._initial, name) for name in names}
+    assert abs(start[names[0]] - start[names[1]]) > 1e-6  # the two goals are told apart by their No-op cost
+    for policy in (None, None):  # twice: the same goals again
+        rows, _ = evaluate_policy(env, policy, 5, 1, seed=1002, options=options)
+        assert [r["start_chamfer_distance"] for r in rows] == pytest.approx(
+            [start[names[i % 2]] for i in range(5)], abs=1e-6)
+    drawn, _ = evaluate_policy(env, None, 5, 1, seed=1002)  # the env's own draw at these seeds: one goal only
+    assert len({round(r["start_chamfer_distance"], 9) for r in drawn}) == 1
+    assert episode_options(OmegaConf.merge(cfg, {"evaluation": {"goal_order": "drawn"}}), env, "test") is None
+    for bad in ([], [("goal", names[0])]):
+        with pytest.raises(ValueError, match="options: expected a non-empty list of reset-option dicts"):
+            evaluate_policy(env, None, 1, 1, seed=0, options=bad)
 
 
 def test_evaluation_ends_an_episode_where_the_policy_stops_and_keeps_the_random_rollout(tmp_path):
@@ -786,7 +813,7 @@ def test_stop_check_auto_keeps_the_check_unless_the_train_goals_end_lower_withou
 
     # the rule itself, on made-up costs: the check goes only when the train goals end strictly lower without it
     def fake_costs(costs):
-        def evaluate_policy(env, policy, episodes, max_steps, *, seed, desc=""):
+        def evaluate_policy(env, policy, episodes, max_steps, *, seed, desc="", options=None):
             return [{"chamfer_distance": c} for c in costs[policy.stop_check]], []
         return evaluate_policy
 
@@ -809,6 +836,14 @@ def test_stop_check_auto_keeps_the_check_unless_the_train_goals_end_lower_withou
     with pytest.raises(ValueError, match="planning.stop_check=auto chooses the check of the stop gate"):
         evaluation.choose_stop_check(_cfg(tmp_path / "unit", ["planning.stop_check=auto", "planning.stop_margin=null"]),
                                      encoder, model, env=env)
+
+
+def _assert_script_refuses(command: list[str], cases) -> None:
+    """Each ``(extra arguments, message)`` of ``cases`` appended to ``command`` fails with ``message`` on stderr and
+    no traceback (the scripts' argument errors are named, not raised)."""
+    for bad, message in cases:
+        refused = subprocess.run([*command, *bad], capture_output=True, text=True, cwd=ROOT)
+        assert refused.returncode != 0 and message in refused.stderr and "Traceback" not in refused.stderr, refused.stderr
 
 
 @pytest.mark.parametrize("dynamics", ["rssm", "ensemble"])
@@ -842,12 +877,10 @@ def test_chosen_action_script_scores_the_planners_action_and_random_ones_on_the_
     assert out["summary"]["all"]["decisions"] == sum(ep["steps"] for ep in out["episodes"])
     if dynamics == "ensemble":
         return
-    for bad, message in ((["--candidates", "1"], "--candidates: expected at least 2, got 1"),
-                         (["--episodes", "0"], "--episodes: expected a positive integer, got 0"),
-                         (["--override", "planning.stop_margin=1"], "expected planning.KEY=VALUE"),
-                         (["--override", "planning.nope=1"], "the run's config has no planning.nope")):
-        refused = subprocess.run([*command[:3], *bad], capture_output=True, text=True, cwd=ROOT)
-        assert refused.returncode != 0 and message in refused.stderr and "Traceback" not in refused.stderr
+    _assert_script_refuses(command[:3], ((["--candidates", "1"], "--candidates: expected at least 2, got 1"),
+                                          (["--episodes", "0"], "--episodes: expected a positive integer, got 0"),
+                                          (["--override", "planning.stop_margin=1"], "expected planning.KEY=VALUE"),
+                                          (["--override", "planning.nope=1"], "the run's config has no planning.nope")))
     missing = subprocess.run([sys.executable, "scripts/chosen_action.py", str(tmp_path / "none.pt")],
                              capture_output=True, text=True, cwd=ROOT)
     assert missing.returncode != 0 and "no checkpoint at" in missing.stderr
@@ -883,12 +916,10 @@ def test_dynamics_swap_script_closes_the_loop_with_the_mlp_ensemble_on_the_runs_
                              capture_output=True, text=True, cwd=ROOT)
     assert lighter.returncode == 0 and "planning.optim_steps=1, planning.top_k=2" in lighter.stdout, lighter.stderr
     assert (tmp_path / "dynamics_swap" / "test_optim_steps1_top_k2.json").is_file()
-    for bad, message in ((["--episodes", "0"], "--episodes: expected a positive integer, got 0"),
-                         (["--split", "tset"], "invalid choice: 'tset'"),
-                         (["--override", "planning.stop_margin=1"], "expected planning.KEY=VALUE"),
-                         (["--override", "planning.nope=1"], "the run's config has no planning.nope")):
-        refused = subprocess.run([*command[:3], *bad], capture_output=True, text=True, cwd=ROOT)
-        assert refused.returncode != 0 and message in refused.stderr and "Traceback" not in refused.stderr
+    _assert_script_refuses(command[:3], ((["--episodes", "0"], "--episodes: expected a positive integer, got 0"),
+                                          (["--split", "tset"], "invalid choice: 'tset'"),
+                                          (["--override", "planning.stop_margin=1"], "expected planning.KEY=VALUE"),
+                                          (["--override", "planning.nope=1"], "the run's config has no planning.nope")))
     missing = subprocess.run([sys.executable, "scripts/dynamics_swap.py", str(tmp_path / "none.pt")],
                              capture_output=True, text=True, cwd=ROOT)
     assert missing.returncode != 0 and "no checkpoint at" in missing.stderr
@@ -915,11 +946,9 @@ def test_dynamics_swap_script_closes_the_loop_with_the_mlp_ensemble_on_the_runs_
     run = json.loads((tmp_path / "metrics.json").read_text())["methods"]["DeformNet"]["episodes"][:2]
     assert loop["noop"] == [ep["start_chamfer_distance"] for ep in run] and len(loop["costs"]) == 2
     assert {p: p.stat().st_mtime_ns for p in storage.rglob("*") if p.is_file()} == before
-    for bad, message in ((["--batch", "2"], "--batch: expected at least 3, got 2"),
-                         (["--episodes", "0"], "--episodes: expected a positive integer, got 0"),
-                         (["--heldout", str(tmp_path / "none.pt")], "no file at")):
-        refused = subprocess.run([*probe[:5], *bad], capture_output=True, text=True, cwd=ROOT)
-        assert refused.returncode != 0 and message in refused.stderr and "Traceback" not in refused.stderr
+    _assert_script_refuses(probe[:5], ((["--batch", "2"], "--batch: expected at least 3, got 2"),
+                                        (["--episodes", "0"], "--episodes: expected a positive integer, got 0"),
+                                        (["--heldout", str(tmp_path / "none.pt")], "no file at")))
 
 
 def test_ensemble_gate_script_trains_members_and_replays_their_gate_on_the_open_episodes(tmp_path):

@@ -425,3 +425,15 @@ def test_the_disagreement_penalty_is_off_by_default_and_needs_an_ensemble_of_two
     cfg = OmegaConf.to_container(_compose(["task=synthetic_poke"]), resolve=True)
     cfg["planning"].pop("disagreement_penalty")
     assert checkpoint_config({"config": cfg}).planning.disagreement_penalty == 0
+
+
+def test_goal_order_cycles_by_default_is_checked_and_drawn_for_checkpoints_written_before_it():
+    assert _compose([]).evaluation.goal_order == "cycle"
+    with pytest.raises(ValueError, match=r"evaluation.goal_order: expected one of \['cycle', 'drawn'\], got 'random'"):
+        validate_config(_compose(["evaluation.goal_order=random"]))
+    cfg = OmegaConf.to_container(_compose(["task=synthetic_poke", "evaluation.goal_order=drawn"]), resolve=True)
+    assert checkpoint_config({"config": cfg}).evaluation.goal_order == "drawn"
+    cfg["evaluation"]["goal_order"] = "cycle"
+    assert checkpoint_config({"config": cfg}).evaluation.goal_order == "cycle"
+    cfg["evaluation"].pop("goal_order")  # evaluated before the key: its episodes drew their goals, and replay so
+    assert checkpoint_config({"config": cfg}).evaluation.goal_order == "drawn"

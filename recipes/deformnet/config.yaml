@@ -183,6 +183,11 @@ planning:
 evaluation:
   episodes: 2                # closed-loop episodes on the test goals (paper: 100 trajectories)
   goal_split: test
+  # cycle: episode i starts on goal i mod G of the split (every goal as often, within one; the seeds S + 1000 + i
+  # as before). drawn: the env draws each episode's goal from its seeded generator, as every run before
+  # 2026-12-24 did (at seeds 0, 1, 2 that put 8, 9 and 10 of 10 test episodes on the split's first goal);
+  # checkpoints from before the key load with drawn, so their scripts replay the run's own episodes
+  goal_order: cycle
   video: true
   compare_random: true       # also evaluate a uniform random policy on the same goals and seeds
   compare_oracle: true       # and iCEM on the true simulator where the task has a cheap model (synthetic_poke)

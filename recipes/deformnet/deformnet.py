@@ -29,6 +29,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     check_ray_backend,
     clone_state,
     diagnostics_rng,
+    episode_options,
     extend_schedule,
     fall_is_within_noise,
     is_better_representation,
@@ -491,7 +492,9 @@ def main(cfg: DictConfig) -> dict:
         run_env = env if split == "train" else test_env
         policy = make_policy(cfg, encoder.eval(), world_model.eval(), run_env, rungs=[*rungs_history, rung])
         rows, _ = evaluate_policy(run_env, policy, cfg.diagnostics.planner_episodes, max_steps,
-                                  seed=cfg.seed + 2000, desc=f"diagnostics ({split} goals)")
+                                  seed=cfg.seed + 2000, desc=f"diagnostics ({split} goals)",
+                                  options=episode_options(cfg, run_env, "train" if split == "train"
+                                                          else cfg.evaluation.goal_split))
         final = float(np.mean([cost_of(r, cfg.task.metrics)[1] for r in rows]))
         start = float(np.mean([cost_of(r, cfg.task.metrics)[1] for r in noop_episodes(rows)]))
         return final, start

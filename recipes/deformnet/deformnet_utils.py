@@ -125,6 +125,8 @@ def checkpoint_config(state: dict) -> DictConfig:
         saved.planning.stop_margin = None
     if OmegaConf.select(saved, "dynamics") is not None and "decode_initial" not in saved.dynamics:
         saved.dynamics.decode_initial = False  # trained before the option: eq. (4) as written
+    if OmegaConf.select(saved, "evaluation") is not None and "goal_order" not in saved.evaluation:
+        saved.evaluation.goal_order = "drawn"  # evaluated before the key: its episodes drew their goals
     return OmegaConf.merge(reference, saved)
 
 
@@ -178,6 +180,7 @@ def validate_config(cfg: DictConfig) -> None:
         "logger.backend": ("wandb", "csv", "none"),
         "logger.mode": ("offline", "online"),
         "evaluation.goal_split": ("train", "test", "all"),
+        "evaluation.goal_order": GOAL_ORDERS,
         "planning.objective": ("sum", "terminal", "embedding_distance", "auto"),
         "planning.imagine_mode": ("sample", "mode"),
         "planning.bound_handling": ("clip", "project"),
@@ -430,6 +433,42 @@ def _genesis_gym_env(cfg: DictConfig, goal_split: str, gym) -> GymEnv:
     if cfg.env.resolution is not None:
         kwargs["resolution"] = cfg.env.resolution
     return GymEnv(cfg.task.env_id, **kwargs)
+
+
+GOAL_ORDERS = ("cycle", "drawn")
+
+
+def gate_opened_config(cfg: DictConfig, overrides: list[str]) -> DictConfig:
+    """``cfg`` with ``overrides`` (``planning.KEY=VALUE`` items of keys the config has) and the stop gate open
+    (``stop_margin=-inf``, both heads' gains logged, no abstaining): how the scripts that replay the gates on a run's
+    episodes plan (``scripts/dynamics_swap.py``, ``scripts/chosen_action.py``).
+
+    Raises:
+        ValueError: an item that is not ``planning.KEY=VALUE``, names one of the gate's keys, or a key the config
+            does not have.
+    """
+    for item in overrides:
+        key, eq, _ = item.partition("=")
+        if not eq or not key.startswith("planning.") or key in ("planning.stop_margin", "planning.stop_check"):
+            raise ValueError(f"--override {item!r}: expected planning.KEY=VALUE (the gate's keys are the script's own)")
+        if OmegaConf.select(cfg, key, default="__missing__") == "__missing__":
+            raise ValueError(f"--override {item!r}: the run's config has no {key}")
+    return OmegaConf.merge(cfg, OmegaConf.from_dotlist(overrides),
+                           {"planning": {"stop_margin": float("-inf"), "stop_check": True, "abstain": False}})
+
+
+def episode_options(cfg: DictConfig, env, split: str) -> list[dict] | None:
+    """The reset options of closed-loop episodes in turn (:func:`~deformnet_recipes.deformnet.evaluation.
+    evaluate_policy` cycles them): with ``evaluation.goal_order=cycle``, one per goal of ``split``, so episode ``i``
+    starts on goal ``i mod G`` and every goal is run as often (within one); ``drawn``: ``None``, the env draws each
+    episode's goal from its generator, seeded per episode (which can put most episodes on one goal: at the seeds
+    1000-1011 of the recipe's seeds 0-2, all but three of 30 test episodes drew the first of two goals)."""
+    if cfg.evaluation.goal_order not in GOAL_ORDERS:
+        raise ValueError(f"evaluation.goal_order: expected one of {list(GOAL_ORDERS)}, got {cfg.evaluation.goal_order!r}")
+    if cfg.evaluation.goal_order == "drawn":
+        return None
+    key = "level" if cfg.env.backend == "maniskill2" else "goal"  # ManiSkill2Env names its goals' levels
+    return [{key: name} for name in unwrapped_env(env).split_goal_names(split)]
 
 
 def unwrapped_env(env):

@@ -11,6 +11,7 @@ from tqdm.auto import tqdm
 
 from deformnet_recipes.deformnet.deformnet_utils import (
     ENV_METRICS,
+    episode_options,
     last_error_norm,
     make_env,
     make_oracle_policy,
@@ -25,8 +26,13 @@ __all__ = ["check_same_start_states", "choose_stop_check", "compare_methods", "c
 
 
 @torch.no_grad()
-def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, desc: str = "evaluate"):
+def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, desc: str = "evaluate",
+                    options: list[dict] | None = None):
     """Run ``episodes`` closed-loop episodes; episode ``i`` is seeded ``seed + i`` for every policy.
+
+    ``options``: reset options cycled over the episodes (episode ``i`` resets with ``options[i % len(options)]``),
+    e.g. :func:`~deformnet_recipes.deformnet.deformnet_utils.episode_options`'s one goal each, so that every goal
+    of the split is run as often; ``None``: the env draws each episode's goal from its seeded generator.
 
     The same seeds give the same goals (and lighting) to every policy compared, so rows of the results
     table are paired: each episode starts from the same state for every policy (checked,
@@ -45,11 +51,14 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
     """
     stateful = policy is not None and hasattr(policy, "make_tensordict_primer")
     run_env = TransformedEnv(env, policy.make_tensordict_primer(), auto_unwrap=False) if stateful else env
+    if options is not None and (not options or not all(isinstance(o, dict) for o in options)):
+        raise ValueError(f"options: expected a non-empty list of reset-option dicts, got {options!r}")
     results, trajectories = [], []
     for i in tqdm(range(episodes), desc=desc, unit="episode"):
         run_env.set_seed(seed + i)
         torch.manual_seed(seed + i)  # the random policy samples the action spec from torch's global generator
-        td, first, logged, stopped = _run_episode(run_env, policy, max_steps)
+        reset = {} if options is None else {"options": dict(options[i % len(options)])}
+        td, first, logged, stopped = _run_episode(run_env, policy, max_steps, reset)
         last = td[-1]["next"] if td is not None else first
         row = {name: float(last[name]) for name in ENV_METRICS}
         row.update(steps=0 if td is None else int(td.shape[0]), success=bool(last["success"]),
@@ -74,16 +83,18 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
 GATE_KEYS = ("predicted_gain", "predicted_gain_check")
 
 
-def _run_episode(env, policy, max_steps: int):
+def _run_episode(env, policy, max_steps: int, reset: dict | None = None):
     """One episode from a reset, as ``EnvBase.rollout(max_steps, policy, break_when_any_done=True)`` runs it,
     except that it also ends, before acting, when the policy writes ``stop=True`` (the gate of
     :class:`~deformnet_rl.planners.DeformNetMPCPolicy`; ``rollout`` cannot skip a step).
+
+    ``reset``: keyword arguments of the env's reset (``options``).
 
     Returns ``(steps, first, logged, stopped)``: the ``(T,)`` stacked steps (``None`` when it stopped
     before the first), the first step's root (the reset observation), each of :data:`GATE_KEYS` the policy
     wrote -> its value at every decision (empty without a gate) and whether the policy stopped it.
     """
-    td = env.reset()
+    td = env.reset(**(reset or {}))
     first, steps, logged, stopped = None, [], {}, False
     for _ in range(max_steps):
         if policy is None:
@@ -217,7 +228,8 @@ def choose_stop_check(cfg, encoder, world_model, *, rungs: list[dict] | None = N
         run_cfg = OmegaConf.merge(cfg, {"planning": {"stop_check": check}})
         policy = make_policy(run_cfg, encoder, world_model, run_env, rungs=rungs)
         rows, _ = evaluate_policy(run_env, policy, cfg.evaluation.episodes, cfg.env.max_steps, seed=seed,
-                                  desc=f"stop_check=auto (train goals, check {'on' if check else 'off'})")
+                                  desc=f"stop_check=auto (train goals, check {'on' if check else 'off'})",
+                                  options=episode_options(cfg, run_env, "train"))
         costs = [cost_of(r, metrics) for r in rows]
         cost_name = costs[0][0]
         means[check] = float(np.mean([c for _, c in costs]))
@@ -255,7 +267,8 @@ def compare_policies(cfg, env, policies: dict, *, strips_dir: Path | None = None
     evaluated = {}
     for name, policy in methods.items():
         episodes, trajectories = evaluate_policy(env, policy, cfg.evaluation.episodes, cfg.env.max_steps,
-                                                 seed=seed, desc=f"evaluate ({name})")
+                                                 seed=seed, desc=f"evaluate ({name})",
+                                                 options=episode_options(cfg, env, cfg.evaluation.goal_split))
         evaluated[name] = {"episodes": episodes}
         if strips_dir is not None and cfg.evaluation.video and trajectories:
             save_episode_strip(trajectories[0], strips_dir / f"episode_{name.split()[0].lower()}.png",
