@@ -21,7 +21,8 @@ random actions, the best of them (a one-step sim oracle over the same few candid
 model ranks first (random shooting with the model), Spearman's rho between predicted and true gain over the
 candidates (per decision, then the mean), and the chosen action's percentile among the random ones, by its
 predicted gain and by its true one. Episode ``i`` is seeded ``seed + 1000 + i`` as the recipe's evaluation, so
-the episodes are the run's own (same goals and start states). Results: ``<run>/chosen_action/<split>.json`` (or ``--json``).
+the episodes are the run's own (same goals and start states); ``--goal-order cycle`` runs a run from before
+``evaluation.goal_order`` on balanced goals instead. Results: ``<run>/chosen_action/<split>.json`` (or ``--json``).
 Each candidate is one primitive (0.5-3.5 s on the CPU preset): 10 episodes of 5 steps with 15 candidates run
 800 primitives.
 """
@@ -153,6 +154,8 @@ def main() -> None:
     parser.add_argument("--split", default="test", choices=["train", "test"], help="the goals (default: test)")
     parser.add_argument("--episodes", type=int, default=None, help="default: the run's evaluation.episodes")
     parser.add_argument("--candidates", type=int, default=15, help="random actions per decision (default 15)")
+    parser.add_argument("--goal-order", choices=["cycle", "drawn"], default=None,
+                        help="the episodes' goals (evaluation.goal_order; default: the run's own, so its episodes)")
     parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                         help="a planning.* key of the run's config to change (repeatable)")
     parser.add_argument("--json", type=Path, default=None,
@@ -166,6 +169,8 @@ def main() -> None:
         raise SystemExit(f"--candidates: expected at least 2, got {args.candidates}")
     state = load_checkpoint(args.checkpoint)
     cfg = checkpoint_config(state)
+    if args.goal_order is not None:
+        cfg.evaluation.goal_order = args.goal_order
     if cfg.env.backend != "genesis":
         raise SystemExit(f"{args.checkpoint}: env.backend={cfg.env.backend}; this script runs candidates from the "
                          "simulator's saved state, which only the Genesis tasks and SyntheticPoke offer")
@@ -203,6 +208,7 @@ def main() -> None:
           f"No-op {cost_name} {np.mean(noop):.4g}; true gain = cost removed by the step / the episode's No-op cost")
     print(table(out))
     suffix = "".join(f"_{item.removeprefix('planning.').replace('=', '')}" for item in args.override)
+    suffix += f"_{args.goal_order}" if args.goal_order else ""
     path = args.json or args.checkpoint.parent / "chosen_action" / f"{args.split}{suffix}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({"summary": out, "episodes": rows, "records": per_episode, "noop": noop,

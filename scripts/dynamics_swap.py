@@ -44,6 +44,8 @@ def main() -> None:
     parser.add_argument("checkpoint", type=Path, help="a finished recipe run's checkpoint.pt (an RSSM run)")
     parser.add_argument("--split", default="test", choices=["train", "test"], help="the goals (default: test)")
     parser.add_argument("--episodes", type=int, default=None, help="default: the run's evaluation.episodes")
+    parser.add_argument("--goal-order", choices=["cycle", "drawn"], default=None,
+                        help="the episodes' goals (evaluation.goal_order; default: the run's own, so its episodes)")
     parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                         help="a planning.* key of the run's config to change (repeatable), e.g. planning.optim_steps=1")
     args = parser.parse_args()
@@ -53,6 +55,9 @@ def main() -> None:
         raise SystemExit(f"--episodes: expected a positive integer, got {args.episodes}")
     state = load_checkpoint(args.checkpoint)
     cfg = checkpoint_config(state)
+    own_order = cfg.evaluation.goal_order
+    if args.goal_order is not None:
+        cfg.evaluation.goal_order = args.goal_order
     if cfg.dynamics.model != "rssm":
         raise SystemExit(f"{args.checkpoint}: dynamics.model={cfg.dynamics.model}; this script swaps an RSSM run's "
                          "dynamics for NeRF-dy's ensemble")
@@ -75,7 +80,7 @@ def main() -> None:
     noop = [cost_of(ep, metrics)[1] for ep in noop_episodes(rows)]
     run_rows = None
     run_metrics = args.checkpoint.parent / "metrics.json"
-    if args.split == "test" and run_metrics.exists():
+    if args.split == "test" and run_metrics.exists() and cfg.evaluation.goal_order == own_order:
         methods = json.loads(run_metrics.read_text())["methods"]
         run_rows = {name: m["episodes"] for name, m in methods.items() if "episodes" in m}
         own_noop = [cost_of(ep, metrics)[1] for ep in noop_episodes(run_rows.get("DeformNet", rows))]
@@ -98,6 +103,7 @@ def main() -> None:
                 print(f"| the run's {name} (its metrics.json) | the run's | {np.mean(costs) / np.mean(noop):.2f} | "
                       f"{r['mean']:+.2f} [{r['low']:+.2f}, {r['high']:+.2f}] | |")
     suffix = "".join(f"_{item.removeprefix('planning.').replace('=', '')}" for item in args.override)
+    suffix += f"_{args.goal_order}" if args.goal_order else ""
     path = args.checkpoint.parent / "dynamics_swap" / f"{args.split}{suffix}.json"
     path.parent.mkdir(exist_ok=True)
     path.write_text(json.dumps({"episodes": rows, "noop": noop, "gates": out, "members": model.members}, indent=1))

@@ -877,6 +877,10 @@ def test_chosen_action_script_scores_the_planners_action_and_random_ones_on_the_
     assert out["summary"]["all"]["decisions"] == sum(ep["steps"] for ep in out["episodes"])
     if dynamics == "ensemble":
         return
+    # a run's own goal order by default (this one's: cycle); --goal-order draws them instead, into a file of its own
+    drawn = subprocess.run([*command, "--goal-order", "drawn"], capture_output=True, text=True, cwd=ROOT)
+    assert drawn.returncode == 0, drawn.stderr
+    assert (tmp_path / "chosen_action" / "test_drawn.json").is_file()
     _assert_script_refuses(command[:3], ((["--candidates", "1"], "--candidates: expected at least 2, got 1"),
                                           (["--episodes", "0"], "--episodes: expected a positive integer, got 0"),
                                           (["--override", "planning.stop_margin=1"], "expected planning.KEY=VALUE"),
