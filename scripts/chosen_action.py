@@ -9,7 +9,8 @@ model, encoder and planner (the run's planning settings, the gate open so every 
     python scripts/chosen_action.py <run>/checkpoint.pt [--split test] [--episodes 10] [--candidates 15]
 
 At every decision it takes the planner's chosen action and ``--candidates`` uniform random actions, and for each
-computes the model's predicted gain (the gate's: the planner's objective, one step) and the **true** gain, from
+computes the model's predicted gain (the gate's: the planner's objective, one step; the RSSM's prior samples drawn
+anew, so the chosen action's differs a little from the gain the gate logged) and the **true** gain, from
 the simulator's saved state (:meth:`deformnet_envs.env.DeformableEnv.one_step_model`, the state restored after;
 SyntheticPoke's analytic poke likewise):
 the cost before the step minus the cost after it, as a fraction of the episode's No-op cost (above 0: the step
@@ -18,8 +19,8 @@ helped). Then the episode goes on with the chosen action, as the run's evaluatio
 Printed per decision set (all decisions; first decisions only; the decisions the run's gate, margin 0 + the
 check, would have executed): the chosen action's mean true gain and the fraction that helped, the same for the
 random actions, the best of them (a one-step sim oracle over the same few candidates), the random action the
-model ranks first (random shooting with the model), Spearman's rho between predicted and true gain over the
-candidates (per decision, then the mean), and the chosen action's percentile among the random ones, by its
+model ranks first (random shooting with the model), Spearman's rho between predicted and true gain over the chosen
+and the random actions (per decision, then the mean), and the chosen action's percentile among the random ones, by its
 predicted gain and by its true one. Episode ``i`` is seeded ``seed + 1000 + i`` as the recipe's evaluation, so
 the episodes are the run's own (same goals and start states); ``--goal-order cycle`` runs a run from before
 ``evaluation.goal_order`` on balanced goals instead. Results: ``<run>/chosen_action/<split>.json`` (or ``--json``).
