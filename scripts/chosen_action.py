@@ -39,16 +39,14 @@ from scipy.stats import spearmanr
 from tensordict.nn import TensorDictModuleBase
 
 from deformnet_recipes.deformnet.deformnet_utils import (
-    checkpoint_config,
     episode_options,
-    gate_opened_config,
     make_env,
     make_policy,
+    replay_config,
     trained_models,
     unwrapped_env,
 )
 from deformnet_recipes.deformnet.evaluation import evaluate_policy, noop_episodes
-from deformnet_rl.checkpoint import load_checkpoint
 from deformnet_rl.latent_dynamics import LatentMPCPolicy
 from deformnet_rl.scoring import bootstrap_interval, cost_of, gate_replay
 
@@ -162,23 +160,17 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None,
                         help="where the results go (default: <run>/chosen_action/<split>[_overrides].json)")
     args = parser.parse_args()
-    if not args.checkpoint.is_file():
-        raise SystemExit(f"chosen_action: no checkpoint at {args.checkpoint}")
     if args.episodes is not None and args.episodes < 1:
         raise SystemExit(f"--episodes: expected a positive integer, got {args.episodes}")
     if args.candidates < 2:
         raise SystemExit(f"--candidates: expected at least 2, got {args.candidates}")
-    state = load_checkpoint(args.checkpoint)
-    cfg = checkpoint_config(state)
-    if args.goal_order is not None:
-        cfg.evaluation.goal_order = args.goal_order
+    try:
+        state, cfg, opened, _ = replay_config(args.checkpoint, args.goal_order, args.override)
+    except ValueError as err:
+        raise SystemExit(f"chosen_action: {err}") from None
     if cfg.env.backend != "genesis":
         raise SystemExit(f"{args.checkpoint}: env.backend={cfg.env.backend}; this script runs candidates from the "
                          "simulator's saved state, which only the Genesis tasks and SyntheticPoke offer")
-    try:
-        opened = gate_opened_config(cfg, args.override)
-    except ValueError as err:
-        raise SystemExit(str(err)) from None
     seed = cfg.seed + 1000
     env = make_env(cfg, goal_split=args.split, seed=seed)
     encoder, _, world_model = trained_models(cfg, state, env)

@@ -26,16 +26,14 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from deformnet_recipes.deformnet.deformnet_utils import (
-    checkpoint_config,
     episode_options,
-    gate_opened_config,
     make_env,
     make_policy,
+    replay_config,
     trained_models,
 )
 from deformnet_recipes.deformnet.evaluation import evaluate_policy, noop_episodes
 from deformnet_recipes.deformnet.members import nerf_dy_model
-from deformnet_rl.checkpoint import load_checkpoint
 from deformnet_rl.scoring import cost_of, cost_reduction, gate_replay, gate_table, scored_gates
 
 
@@ -49,22 +47,15 @@ def main() -> None:
     parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                         help="a planning.* key of the run's config to change (repeatable), e.g. planning.optim_steps=1")
     args = parser.parse_args()
-    if not args.checkpoint.is_file():
-        raise SystemExit(f"dynamics_swap: no checkpoint at {args.checkpoint}")
     if args.episodes is not None and args.episodes < 1:
         raise SystemExit(f"--episodes: expected a positive integer, got {args.episodes}")
-    state = load_checkpoint(args.checkpoint)
-    cfg = checkpoint_config(state)
-    own_order = cfg.evaluation.goal_order
-    if args.goal_order is not None:
-        cfg.evaluation.goal_order = args.goal_order
+    try:
+        state, cfg, opened, own_order = replay_config(args.checkpoint, args.goal_order, args.override)
+    except ValueError as err:
+        raise SystemExit(f"dynamics_swap: {err}") from None
     if cfg.dynamics.model != "rssm":
         raise SystemExit(f"{args.checkpoint}: dynamics.model={cfg.dynamics.model}; this script swaps an RSSM run's "
                          "dynamics for NeRF-dy's ensemble")
-    try:
-        opened = gate_opened_config(cfg, args.override)
-    except ValueError as err:
-        raise SystemExit(str(err)) from None
     env = make_env(cfg, goal_split=args.split, seed=cfg.seed + 1000)
     encoder, renderer, _ = trained_models(cfg, state, env)
     model = nerf_dy_model(cfg, state, args.checkpoint, encoder, renderer, env)

@@ -23,6 +23,7 @@ from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv
 from torchrl.envs.gym_like import BaseInfoDictReader
 from torchrl.modules import CEMPlanner, MPPIPlanner
 
+from deformnet_rl.checkpoint import load_checkpoint
 from deformnet_rl.diagnostics import one_step_error_norm
 from deformnet_rl.ensemble import DeformNetEnsembleLatentEnv
 from deformnet_rl.latent_dynamics import (
@@ -436,6 +437,25 @@ def _genesis_gym_env(cfg: DictConfig, goal_split: str, gym) -> GymEnv:
 
 
 GOAL_ORDERS = ("cycle", "drawn")
+
+
+def replay_config(checkpoint, goal_order: str | None, overrides: list[str]) -> tuple[dict, DictConfig, DictConfig, str]:
+    """What the scripts that replay a finished run's episodes start from (``scripts/dynamics_swap.py``,
+    ``scripts/chosen_action.py``): ``(state, cfg, opened, own_order)``, the checkpoint's state and config
+    (:func:`checkpoint_config`) with ``evaluation.goal_order`` set to ``goal_order`` unless ``None``, that config
+    with the gate open and ``overrides`` (:func:`gate_opened_config`), and the run's own goal order.
+
+    Raises:
+        ValueError: no file at ``checkpoint``, or a bad override (:func:`gate_opened_config`).
+    """
+    if not Path(checkpoint).is_file():
+        raise ValueError(f"no checkpoint at {checkpoint}")
+    state = load_checkpoint(checkpoint)
+    cfg = checkpoint_config(state)
+    own_order = cfg.evaluation.goal_order
+    if goal_order is not None:
+        cfg.evaluation.goal_order = goal_order
+    return state, cfg, gate_opened_config(cfg, overrides), own_order
 
 
 def gate_opened_config(cfg: DictConfig, overrides: list[str]) -> DictConfig:
