@@ -15,6 +15,11 @@ representation:
   batch_size: 2
 dynamics:
   updates: 1000
+planning:
+  # the gate's check, as cpu_long: also ask the reward head and stop when either head expects no gain. Decided on the
+  # train goals of the session-54 quickstart model (10 episodes, seed 0: 0.86x -> 0.71x the No-op cost; docs/learning.md,
+  # "The quickstart's gate check")
+  stop_check: true
 evaluation:
   # 10, as cpu_long: with 4 the recipe's own row was decided by the draws (one model 1.04x the No-op cost on 4
   # episodes in the run, 0.65x on 16 in a fresh process; README, "Two commands"); about 10 s per episode pair
