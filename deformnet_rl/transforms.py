@@ -20,6 +20,7 @@ from torchrl.envs.transforms.utils import _set_missing_tolerance
 
 from deformnet_rl._validation import as_float_tensor, check_finite
 from deformnet_rl.cameras import unproject_depth, validate_extrinsics, validate_intrinsics
+from deformnet_rl.seeding import mixed_seed
 
 __all__ = ["RGBDToPointCloud", "fuse_rgbd", "farthest_point_sample"]
 
@@ -376,6 +377,13 @@ class RGBDToPointCloud(Transform):
         self.goal_prefix = goal_prefix
         self.seed = int(seed)
         self._generator = torch.Generator().manual_seed(self.seed)
+
+    def reseed(self, seed: int) -> None:
+        """Restart the subset generator from ``seed`` mixed with the transform's own ``seed``
+        (:func:`deformnet_rl.seeding.mixed_seed`): the clouds fused in an episode then depend on its seed alone,
+        not on what the transform fused before. :func:`deformnet_rl.seeding.reseed_episode` calls it before each
+        evaluation episode; TorchRL's ``set_seed`` does not reach transforms."""
+        self._generator.manual_seed(mixed_seed(self.seed, seed))
 
     # ------------------------------------------------------------------ keys
     def _prefixed(self, key: NestedKey) -> NestedKey:

@@ -57,6 +57,7 @@ from deformnet_rl.checkpoint import load_checkpoint
 from deformnet_rl.ensemble import DeformNetEnsembleMPCPolicy
 from deformnet_rl.planners import DeformNetMPCPolicy
 from deformnet_rl.scoring import cost_of, gate_replay, gate_table, scored_gates
+from deformnet_rl.seeding import seeded_modules
 
 
 class MemberGains:
@@ -74,6 +75,12 @@ class MemberGains:
 
     def make_tensordict_primer(self):
         return self.policy.make_tensordict_primer()
+
+    def reseed(self, seed: int) -> None:
+        """Each episode's reseed (``deformnet_rl.seeding.reseed_episode``) reaches the run's policy (its planner,
+        which the members share), as in the run's own evaluation."""
+        for module in seeded_modules(policy=self.policy):
+            module.reseed(seed)
 
     @torch.no_grad()
     def __call__(self, td):
@@ -115,6 +122,11 @@ class RecordMemberGains:
 
     def make_tensordict_primer(self):
         return self.policy.make_tensordict_primer()
+
+    def reseed(self, seed: int) -> None:
+        """As :meth:`MemberGains.reseed`: the wrapped policy's planner, reseeded for each episode."""
+        for module in seeded_modules(policy=self.policy):
+            module.reseed(seed)
 
     def __call__(self, td):
         td = self.policy(td)

@@ -192,6 +192,11 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
 
     again = evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episodes=1"])
     assert again["DeformNet"]["summary"]["chamfer_distance"]["n"] == 1
+    # each episode is reseeded whole (deformnet_rl.seeding.reseed_episode): the run's first episode again, to the
+    # bit, from the checkpoint, though the run's fusion transform and planner drew from their generators before it
+    for method in ("DeformNet", "Random"):
+        ran, replayed = payload["methods"][method]["episodes"][0], again[method]["episodes"][0]
+        assert replayed["actions"] == ran["actions"] and replayed["per_step"] == ran["per_step"], method
     assert (tmp_path / "evaluate" / "metrics.md").exists()
     # a second evaluation goes to its own folder: nothing already written is lost
     first = (tmp_path / "evaluate" / "metrics.json").read_text()

@@ -23,6 +23,8 @@ from torchrl.modules.planners.common import (
     _planning_done_keys,
 )
 
+from deformnet_rl.seeding import mixed_seed
+
 __all__ = ["ICEMPlanner", "colored_noise"]
 
 
@@ -424,7 +426,8 @@ class ICEMPlanner(MPCPlannerBase):
             self._init_mean = m
         if seed is None:
             seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))
-        self._generator = torch.Generator(device=device).manual_seed(int(seed))
+        self.seed = int(seed)
+        self._generator = torch.Generator(device=device).manual_seed(self.seed)
         self._done_keys = _planning_done_keys(env)
         self._warm: dict | None = None
         self._warned_not_differentiable = False
@@ -455,6 +458,13 @@ class ICEMPlanner(MPCPlannerBase):
     def reset(self) -> None:
         """Forget the warm start (shifted mean and elites); call at the start of a new episode."""
         self._warm = None
+
+    def reseed(self, seed: int) -> None:
+        """Restart the sampling generator from ``seed`` mixed with the planner's own seed
+        (:func:`deformnet_rl.seeding.mixed_seed`), so an episode's candidates depend on its seed alone;
+        :func:`deformnet_rl.seeding.reseed_episode` calls it before each evaluation episode. The warm start is
+        left as it is (``reset`` and ``is_init`` drop it)."""
+        self._generator.manual_seed(mixed_seed(self.seed, seed))
 
     # -- sampling ---------------------------------------------------------------------------------------
 

@@ -20,6 +20,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     planned_objective,
 )
 from deformnet_rl.scoring import cost_of, cost_reduction, results_table, step_ratios, step_table, summarise
+from deformnet_rl.seeding import reseed_episode
 
 __all__ = ["check_same_start_states", "choose_stop_check", "compare_methods", "compare_policies", "evaluate_checkpoint", "evaluate_policy", "noop_episodes",
            "save_episode_strip", "save_step_figure", "save_model_figures"]
@@ -36,9 +37,12 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
 
     The same seeds give the same goals (and lighting) to every policy compared, so rows of the results
     table are paired: each episode starts from the same state for every policy (checked,
-    :func:`check_same_start_states`). The observed point clouds are not drawn per episode: the fusion transform
-    (:class:`~deformnet_rl.transforms.RGBDToPointCloud`) and the planner draw from generators of their own that
-    ``set_seed`` does not reset, so an episode's subsets of its frames depend on what ran on the env before. ``policy=None`` acts uniformly at random in the action space.
+    :func:`check_same_start_states`). Each episode is reseeded whole (:func:`deformnet_rl.seeding.reseed_episode`):
+    the env, torch's generator, and the generators of their own that the fusion transform
+    (:class:`~deformnet_rl.transforms.RGBDToPointCloud`) and the planner draw from, so episode ``i`` of a run and
+    the same episode re-evaluated from the checkpoint in a fresh process see the same clouds and candidates, and
+    every policy compared sees the same cloud of each start frame. ``policy=None`` acts uniformly at random in the
+    action space.
 
     Returns:
         ``(episodes, trajectories)``: per episode the env's metrics after its last step (plus ``steps``,
@@ -55,8 +59,9 @@ def evaluate_policy(env, policy, episodes: int, max_steps: int, *, seed: int, de
         raise ValueError(f"options: expected a non-empty list of reset-option dicts, got {options!r}")
     results, trajectories = [], []
     for i in tqdm(range(episodes), desc=desc, unit="episode"):
-        run_env.set_seed(seed + i)
-        torch.manual_seed(seed + i)  # the random policy samples the action spec from torch's global generator
+        # the env's draws, torch's generator (the RSSM's samples, the random policy) and the fusion transform's and
+        # the planner's own generators: an episode depends on its seed alone, not on the episodes run before it
+        reseed_episode(run_env, policy, seed + i)
         reset = {} if options is None else {"options": dict(options[i % len(options)])}
         td, first, logged, stopped = _run_episode(run_env, policy, max_steps, reset)
         last = td[-1]["next"] if td is not None else first
