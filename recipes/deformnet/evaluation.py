@@ -212,10 +212,11 @@ def choose_stop_check(cfg, encoder, world_model, *, rungs: list[dict] | None = N
     Both policies run ``evaluation.episodes`` episodes on the train goals, episode ``i`` seeded ``seed + 1000 +
     i`` for both (the seeds the test evaluation uses, on the other split), each on a new env, ``make_env(cfg,
     goal_split="train", seed=cfg.seed + 1000)``, so the choice is what ``deformnet-rl evaluate
-    evaluation.goal_split=train planning.stop_check=true|false`` on the saved model shows. A new env each: the
-    point-cloud fusion draws its subsets from a generator of its own that ``set_seed`` does not reset, so a second
-    policy on the same env sees other subsets of the same frames (measured on Poke s0: 0.154 ×100 CD without the
-    check on a new env, 0.170 after the run with it). Ties keep the check. ``env``: one env for both (tests).
+    evaluation.goal_split=train planning.stop_check=true|false`` on the saved model shows. A new env each was
+    needed before the evaluation reseeded every episode whole (:func:`deformnet_rl.seeding.reseed_episode`): the
+    fusion's generator ran on across episodes, so a second policy on the same env saw other subsets of the same
+    frames (measured on Poke s0: 0.154 ×100 CD without the check on a new env, 0.170 after the run with it); it is
+    kept, so each option is also its own process's first. Ties keep the check. ``env``: one env for both (tests).
 
     Returns ``{"stop_check", "with_check", "without_check", "cost_metric", "episodes", "seed"}``: the choice and
     the two mean costs it compared.
