@@ -10,6 +10,7 @@ Layers (each importable on its own):
 * :mod:`deformnet_rl.world_model` -- the latent model env any TorchRL planner plans on;
 * :mod:`deformnet_rl.planners` -- iCEM with a gradient step, MPC policy;
 * :mod:`deformnet_rl.ensemble` -- planning on several world models at once (worst or mean return).
+* :mod:`deformnet_rl.seeding` -- per-episode seeds for the generators TorchRL's ``set_seed`` does not reach.
 
 The library never imports a simulator; the task suite lives in ``deformnet_envs``.
 """

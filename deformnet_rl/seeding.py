@@ -72,7 +72,6 @@ def reseed_episode(env, policy, seed: int) -> None:
 
     Examples:
         >>> import torch
-        >>> from torchrl.envs import TransformedEnv
         >>> from deformnet_rl.planners import ICEMPlanner
         >>> from deformnet_rl.planners.control_problems import PointMassEnv
         >>> planner = ICEMPlanner(PointMassEnv(), 3, 2, 16, 4, seed=0)
