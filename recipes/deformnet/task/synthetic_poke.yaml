@@ -42,6 +42,8 @@ planning:                  # chosen on the train goals (README, 120 episodes): b
   num_candidates: 512
   top_k: 32
   init_std: 1.0
+  # the stop gate's check stays off here: preset=cpu turned it on in session 55 on Pinch's evidence, not this task's
+  stop_check: false
 evaluation:
   episodes: 60
 diagnostics:
