@@ -201,10 +201,13 @@ def test_decode_initial_is_a_checked_bool_and_false_for_checkpoints_written_befo
         validate_config(_compose(["dynamics.decode_initial=yes"]))
 
 
-def test_stop_check_is_a_checked_bool_off_by_default_and_needs_the_gate():
+def test_stop_check_is_a_checked_bool_on_in_both_cpu_presets_and_needs_the_gate():
     from deformnet_recipes.deformnet.deformnet_utils import make_policy
 
-    assert _compose([]).planning.stop_check is False
+    # the quickstart (preset=cpu) asks both heads since session 55 (docs/learning.md, "The quickstart's gate check");
+    # SyntheticPoke's task file keeps the check off, as its figures were measured
+    assert _compose([]).planning.stop_check is True
+    assert _compose(["task=synthetic_poke"]).planning.stop_check is False
     long = _compose(["preset=cpu_long"])  # the long preset asks both heads (docs/learning.md, "Asking the other head too")
     assert long.planning.stop_check is True and long.planning.stop_margin == 0.0
     validate_config(long)
