@@ -123,10 +123,7 @@ class RecordMemberGains:
     def make_tensordict_primer(self):
         return self.policy.make_tensordict_primer()
 
-    def reseed(self, seed: int) -> None:
-        """As :meth:`MemberGains.reseed`: the wrapped policy's planner, reseeded for each episode."""
-        for module in seeded_modules(policy=self.policy):
-            module.reseed(seed)
+    reseed = MemberGains.reseed  # the wrapped policy's planner, reseeded for each episode
 
     def __call__(self, td):
         td = self.policy(td)
