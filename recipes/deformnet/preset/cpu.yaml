@@ -15,6 +15,9 @@ representation:
   batch_size: 2
 dynamics:
   updates: 1000
+  # decode_initial stays false (eq. (4) as written): with it the train goals' cost rose at seeds 0 and 1 (0.66x ->
+  # 0.70x the No-op's, 10 episodes each; the test goals fell, 0.83x -> 0.79x, and do not decide; docs/learning.md,
+  # "Decoding the first posterior in the quickstart")
 planning:
   # the gate's check, as cpu_long: also ask the reward head and stop when either head expects no gain. Decided on the
   # train goals of the session-54 quickstart model (10 episodes, seed 0: 0.86x -> 0.71x the No-op cost; docs/learning.md,

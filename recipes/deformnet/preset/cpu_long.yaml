@@ -25,7 +25,9 @@ dynamics:
   updates: 1200
   # decode the first posterior too (DreamerV2's way): measured on this preset, seed 0, it left Poke level and
   # lowered the cost on Pinch (0.70x -> 0.66x the No-op's), Pile, Transport and Push (docs/learning.md, "Decoding the
-  # first posterior"); SyntheticPoke sets it too; the quickstart (`cpu`) keeps eq. (4) as written, not re-measured
+  # first posterior"); SyntheticPoke sets it too; the quickstart (`cpu`) keeps eq. (4) as written: on its train goals
+  # it raised the cost (session 56, seeds 0 and 1: 0.66x -> 0.70x; docs/learning.md, "Decoding the first posterior in
+  # the quickstart")
   decode_initial: true
 planning:
   # objective stays embedding_distance (the default): objective=auto (the head that ranks the held-out states against
