@@ -1,7 +1,7 @@
 """Planning on several DeformNet world models at once: the return of a plan is the worst (or the mean) model's.
 
-One RSSM trained on a few hundred transitions is confidently wrong where its data say little (README, "Does it
-learn?": on Push and Pile both of its heads expect first pushes to gain that raise the true cost). Models of the
+One RSSM trained on a few hundred transitions is confidently wrong where its data say little (docs/history.md,
+"Does it learn?": on Push and Pile both of its heads expect first pushes to gain that raise the true cost). Models of the
 same config trained on the same data from other seeds disagree there. :class:`DeformNetEnsembleLatentEnv` is a
 ``ModelBasedEnvBase`` over ``K`` such models, so any TorchRL planner (``CEMPlanner``, ``MPPIPlanner``,
 :class:`~deformnet_rl.planners.ICEMPlanner`) ranks a candidate by the return every model predicts for it, reduced

@@ -104,7 +104,7 @@ class DeformNetMPCPolicy(TensorDictModuleBase):
     3.1 against 0.46). For a model trained with ``DeformNetDynamicsLoss(decode_initial=True)`` the head's
     decoding of the initial posterior is trained too, and ``gain_start="decoded"`` uses it. Elsewhere the head's
     own output is the fair reference: on Poke's test goals the gate with ``e_t`` throughout got the sign of
-    the true change right on 30% of the steps, with ``e^(h_t)`` on 74% (README). For ``"sum"`` and
+    the true change right on 30% of the steps, with ``e^(h_t)`` on 74% (docs/learning.md). For ``"sum"`` and
     ``"terminal"`` it is the reward head's mean prediction after the action minus its prediction at the
     current posterior (at an episode start, the initial posterior, with the same caveat). It is a fresh
     evaluation of the chosen action: the planner's own best return is the maximum over many noisy

@@ -25,7 +25,7 @@ planning:
   stop_check: true
 evaluation:
   # 10, as cpu_long: with 4 the recipe's own row was decided by the draws (one model 1.04x the No-op cost on 4
-  # episodes in the run, 0.65x on 16 in a fresh process; README, "Two commands"); about 10 s per episode pair
+  # episodes in the run, 0.65x on 16 in a fresh process; docs/history.md); about 10 s per episode pair
   episodes: 10
 diagnostics:
   planner_episodes: 1

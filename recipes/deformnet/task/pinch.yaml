@@ -7,5 +7,5 @@ task:
 collect:
   # The cube, the domain, the fingers and the camera ring are symmetric under quarter turns about z:
   # every trajectory is also stored turned by 90, 180 and 270 degrees (4x the data; measured on the
-  # quickstart: 0.95x the No-op cost against 1.67x without, README "Does it learn?").
+  # quickstart: 0.95x the No-op cost against 1.67x without, docs/learning.md, "quarter-turn augmentation").
   rotation_augmentation: true

@@ -36,7 +36,7 @@ dynamics:
   action_frequencies: 3    # the poke position through a positional encoding: one-step error 18.6 against 23.5 raw
   decode_initial: true     # decode the first posterior too: 0.45x the No-op cost against 0.54-0.56x in the two
                            # runs before without it (seed 0; the option measured first on five Genesis tasks)
-planning:                  # chosen on the train goals (README, 120 episodes): best for the RSSM and the ensemble
+planning:                  # chosen on the train goals (docs/learning.md, 120 episodes): best for the RSSM and the ensemble
   horizon: 2               # test's `line` needs two pokes; horizon 1 left it greedy (0.70-0.80x No-op there)
   optim_steps: 20
   num_candidates: 512
