@@ -42,7 +42,7 @@ test: setup
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 lint: setup
-	$(VENV)/bin/ruff check deformnet_rl envs recipes benchmarks tests
+	$(VENV)/bin/ruff check deformnet_rl envs recipes benchmarks tests scripts examples
 
 # The peer planners of benchmarks/planners.py --peers (mbrl-lib's and pytorch_icem's iCEM). --no-deps: both
 # would otherwise pull an unpinned torch (a CUDA build) and gym; what they need at run time is listed here.
