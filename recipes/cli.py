@@ -36,7 +36,7 @@ def _fail(command: str, err: BaseException) -> int:
 def _override_problem(overrides: list[str]) -> str | None:
     """What is wrong with ``train``'s overrides, in one line, before hydra turns it into a page: an argument
     that is not ``key=value``, an unknown key, or a task/preset file that does not exist."""
-    from deformnet_recipes.deformnet.deformnet_utils import CONFIG_DIR, known_config_keys
+    from deformnet_recipes.deformnet.config_keys import CONFIG_DIR, known_config_keys
 
     known = known_config_keys()
     groups = {g: sorted(p.stem for p in (CONFIG_DIR / g).glob("*.yaml")) for g in ("task", "preset")}
@@ -60,6 +60,42 @@ def _override_problem(overrides: list[str]) -> str | None:
     return None
 
 
+def _import_genesis_first(overrides: list[str]) -> bool:
+    """Import Genesis before the recipe's own imports when ``train``'s task runs on it; returns whether it did.
+
+    Quadrants, Genesis's kernel compiler, inspects the calling frame of each of the ~1,000 kernels Genesis defines at
+    import (``_inside_class``, through ``inspect.getframeinfo``). For a kernel defined at module level that frame is
+    importlib's own, whose file does not exist, so every such call scans all of ``sys.modules``
+    (``inspect.getmodule`` never finds it in its cache): the import's time grows with what was imported before it.
+    After the recipe's imports (torchrl, hydra, wandb: about 4,600 modules) importing Genesis and building the first
+    Pinch scene took longer than with Genesis imported first (``benchmarks/startup.py`` times both orders). A task
+    that runs elsewhere (``synthetic_poke``, ``env.backend=maniskill2``) imports nothing here. An ImportError is left
+    to the env, whose own import of Genesis then names what is missing.
+    """
+    for item in overrides:
+        if item.startswith("env.backend=") and item.split("=", 1)[1] != "genesis":
+            return False
+    tasks = [item.split("=", 1)[1] for item in overrides if item.startswith("task=")]
+    from deformnet_envs import TASKS  # the Genesis tasks: gymnasium and the task specs, no simulator
+
+    if tasks:
+        task = tasks[-1]
+    else:  # config.yaml's default task (its defaults list)
+        import yaml
+
+        from deformnet_recipes.deformnet.config_keys import CONFIG_DIR
+
+        defaults = yaml.safe_load((CONFIG_DIR / "config.yaml").read_text()).get("defaults", [])
+        task = next((d["task"] for d in defaults if isinstance(d, dict) and "task" in d), None)
+    if task is None or task.capitalize() not in TASKS:
+        return False
+    try:
+        import genesis  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     from deformnet_rl.allocator import retain_freed_memory
@@ -78,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         problem = _override_problem(rest)
         if problem:
             return _fail("train", problem)
+        _import_genesis_first(rest)  # before the recipe's imports (torchrl, hydra, wandb, ...)
         sys.argv = [sys.argv[0], *rest]
         # hydra's own errors and the recipe's config errors exit with one line
         import importlib

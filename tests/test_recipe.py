@@ -327,6 +327,29 @@ def test_cli_errors_are_one_line_with_a_failing_status(tmp_path, argv, expected)
     assert expected in lines[0] and "Traceback" not in done.stderr and "weights_only" not in done.stderr
 
 
+def test_train_imports_genesis_first_only_for_a_genesis_task():
+    """The CLI imports Genesis before the recipe (whose torchrl and hydra would slow its import) for a Genesis task
+    only, and checks the overrides before either."""
+    code = ("import sys; from deformnet_recipes.cli import _import_genesis_first as f, _override_problem as p; "
+            "print(p(['task=poke', '+planning.horizn=3']) is not None, 'torchrl' in sys.modules, "
+            "f(['task=synthetic_poke']), f(['task=pinch', 'env.backend=maniskill2']), 'genesis' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.stdout.split() == ["True", "False", "False", "False", "False"], done.stderr
+
+
+@pytest.mark.genesis
+def test_train_imports_genesis_before_torchrl_for_the_default_task():
+    from deformnet_envs.backends.genesis import genesis_available
+
+    ok, why = genesis_available()
+    if not ok:
+        pytest.skip(f"genesis unavailable: {why}")
+    code = ("import sys; from deformnet_recipes.cli import _import_genesis_first as f; "
+            "print(f(['preset=cpu']), 'genesis' in sys.modules, 'torchrl' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.stdout.split()[-3:] == ["True", "True", "False"], done.stderr
+
+
 def test_compare_methods_refuses_methods_that_started_an_episode_from_different_states():
     from deformnet_recipes.deformnet.deformnet_utils import ENV_METRICS
     from deformnet_recipes.deformnet.evaluation import check_same_start_states, noop_episodes

@@ -23,6 +23,7 @@ from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv
 from torchrl.envs.gym_like import BaseInfoDictReader
 from torchrl.modules import CEMPlanner, MPPIPlanner
 
+from deformnet_recipes.deformnet.config_keys import CONFIG_DIR, known_config_keys, leaf_keys
 from deformnet_rl.checkpoint import load_checkpoint
 from deformnet_rl.diagnostics import one_step_error_norm
 from deformnet_rl.ensemble import DeformNetEnsembleLatentEnv
@@ -69,7 +70,6 @@ __all__ = [
     "summarise",
 ]
 
-CONFIG_DIR = Path(__file__).parent
 # Metrics the task envs put in `info` (deformnet_envs.env.DeformableEnv) and the recipe reads back.
 ENV_METRICS = ("chamfer_distance", "earth_movers_distance", "soft_iou", "d2cd")
 # env.backend: genesis (the DeformNet/<Task>-v0 envs) | maniskill2 (DeformNet/ManiSkill2-<Task>-v0, own venv).
@@ -86,27 +86,6 @@ UNSTORED_KEYS = (*_UNSTORED, *[("next", k) for k in _UNSTORED])
 
 
 # ----------------------------------------------------------------------------------------------- config
-def _leaf_keys(cfg, prefix="") -> set[str]:
-    if isinstance(cfg, DictConfig):
-        cfg = OmegaConf.to_container(cfg, resolve=False)
-    keys = set()
-    for key, value in cfg.items():
-        if key in ("defaults", "hydra"):
-            continue
-        name = f"{prefix}{key}"
-        # table_scale is a free-form mapping metric -> factor
-        if isinstance(value, dict) and name != "task.table_scale":
-            keys |= _leaf_keys(value, name + ".")
-        else:
-            keys.add(name)
-    return keys
-
-
-def known_config_keys() -> set[str]:
-    """Every leaf key ``config.yaml`` declares (``task.table_scale`` counts as one)."""
-    return _leaf_keys(OmegaConf.load(CONFIG_DIR / "config.yaml"))
-
-
 def checkpoint_config(state: dict) -> DictConfig:
     """The config a checkpoint was trained with; keys added to ``config.yaml`` since take their defaults, except
     ``planning.stop_margin``: a checkpoint from before the stop gate is evaluated without it, as it was, and
@@ -171,7 +150,7 @@ def validate_config(cfg: DictConfig) -> None:
         ValueError: unknown keys, or a choice outside its allowed values.
     """
     known = known_config_keys()
-    seen = _leaf_keys(cfg)
+    seen = leaf_keys(cfg)
     unknown = sorted(seen - known)
     if unknown:
         sections = sorted({k.split(".")[0] for k in known})
