@@ -45,6 +45,7 @@ from deformnet_recipes.deformnet.evaluation import compare_policies
 from deformnet_rl.checkpoint import load_checkpoint
 from deformnet_rl.latent_dynamics import LatentDynamicsEnsemble, LatentDynamicsEnv, LatentMPCPolicy
 from deformnet_rl.planners import DeformNetMPCPolicy, ICEMPlanner, RewardToGo
+from deformnet_rl.scoring import cost_of
 from deformnet_rl.world_model import DeformNetLatentEnv
 
 PLANNERS = ("icem", "cem", "mppi")
@@ -71,7 +72,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--episodes", type=int, default=None, help="test episodes (default: the run's own)")
     parser.add_argument("--split", default="test", help="goal split (default: test)")
     parser.add_argument("--planners", nargs="+", default=list(PLANNERS), choices=PLANNERS)
-    parser.add_argument("--json", type=Path, default=None, help="write every method's summary and reduction here")
+    parser.add_argument("--json", type=Path, default=None,
+                        help="write every method's summary, reduction and per-episode cost here")
     args = parser.parse_args(argv)
     if args.episodes is not None and args.episodes < 1:
         parser.error(f"--episodes: expected a positive count, got {args.episodes}")
@@ -119,7 +121,9 @@ def main(argv: list[str] | None = None) -> dict:
           f"stop gate margin {margin}")
     print(table)
     if args.json is not None:
-        args.json.write_text(json.dumps({name: {"summary": r["summary"], "reduction": r["reduction"]}
+        metrics = list(cfg.task.metrics)
+        args.json.write_text(json.dumps({name: {"summary": r["summary"], "reduction": r["reduction"],
+                                                "costs": [cost_of(ep, metrics)[1] for ep in r["episodes"]]}
                                          for name, r in results.items()}, indent=1, default=float))
         print(f"written: {args.json}")
     return results

@@ -44,6 +44,7 @@ def test_torchrl_planners_scores_cem_mppi_and_icem_on_the_same_episodes(checkpoi
             assert [ep["start_chamfer_distance"] for ep in results[name]["episodes"]] == starts
     saved = json.loads(out.read_text())
     assert set(saved) == set(names) and "mean" in saved["CEM (TorchRL)"]["reduction"]
+    assert saved["No-op"]["costs"] == starts  # the task's cost (CD) of each episode, in order
 
 
 def test_torchrl_planners_names_a_bad_checkpoint_split_and_count(tmp_path, checkpoint):
@@ -67,3 +68,17 @@ def test_own_training_loop_runs_every_step_and_scores_against_no_op(capsys):
     assert "| No-op | " in capsys.readouterr().out
     with pytest.raises(SystemExit):
         main(["--episodes", "0"])
+
+
+def test_the_readme_python_blocks_run_in_order():
+    """The README's code (the parts wired by hand, then NeRF-dy's model on the same env) runs as printed."""
+    import re
+
+    text = (EXAMPLES.parent / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    assert len(blocks) >= 2
+    namespace: dict = {}
+    for block in blocks:
+        exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102 - the README's own code
+    assert namespace["rollout"]["action"].shape == (3, 2)
+    assert namespace["policy"].__class__.__name__ == "LatentMPCPolicy"

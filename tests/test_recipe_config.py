@@ -392,6 +392,19 @@ def test_epochs_make_each_rounds_updates_follow_the_buffer_and_null_keeps_update
     assert extend_schedule(cfg, progress, 1, 999) == {"representation": 250, "dynamics": 4}  # kept, not recomputed
 
 
+def test_pile_plans_on_nerf_dys_ensemble_with_the_disagreement_penalty_and_no_other_task_does():
+    # rule Z2 (session 57): on Pile the MLP ensemble with the penalty beat No-op at seeds 1 and 2, the RSSM did not
+    for preset in ("cpu", "cpu_long", "paper"):
+        pile = _compose(["task=pile", f"preset={preset}"])
+        assert (pile.dynamics.model, pile.planning.disagreement_penalty, pile.dynamics.ensemble.members) == \
+            ("ensemble", 2.0, 5)
+        for task in ("pinch", "poke", "write", "push", "transport", "synthetic_poke"):
+            other = _compose([f"task={task}", f"preset={preset}"])
+            assert (other.dynamics.model, other.planning.disagreement_penalty) == ("rssm", 0.0)
+    validate_config(_compose(["task=pile", "preset=cpu_long"]))
+    assert _compose(["task=pile", "dynamics.model=rssm"]).dynamics.model == "rssm"  # the paper's model, one key away
+
+
 def test_the_cd_alignment_is_off_by_default_and_refused_on_a_task_not_scored_by_cd():
     assert _compose([]).representation.cd_alignment.weight == 0
     # Pile sets it (rules R and S, session 52), at every preset; Push, where it made the plans worse, does not
