@@ -13,13 +13,14 @@ one file. The steps are the paper's (Sec. III):
    score the final Chamfer distance against doing nothing (each episode's start state) and a random policy, episode
    by episode on the same seeds.
 
-The recipe (``deformnet-rl train task=synthetic_poke``) does the same with more: hindsight goal relabeling, the
-per-round diagnostics, checkpoints and MPC rounds. Its defaults reach 0.37x the No-op cost (README, "Does it
+The sizes are those of the recipe's SyntheticPoke defaults (``deformnet-rl train task=synthetic_poke``), which does
+the same with more: hindsight goal relabeling, the per-round diagnostics, checkpoints, and the clouds' embeddings
+refreshed as the encoder trains. Its defaults reach 0.37x the No-op cost (README, "Does it
 learn?"); what this plain loop reaches is printed at its end, and the README gives a measured run.
 
 Usage::
 
-    python examples/own_training_loop.py                 # about 6 minutes on 2 CPU cores
+    python examples/own_training_loop.py                 # the recipe's SyntheticPoke sizes (README: its time)
     python examples/own_training_loop.py --trajectories 100 --nerf-updates 20 --rssm-updates 50 --episodes 4
 """
 from __future__ import annotations
@@ -154,10 +155,10 @@ def run_episodes(env, policy, episodes: int, seed: int, goals: list[str]) -> tup
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trajectories", type=int, default=600, help="random trajectories to train on")
+    parser.add_argument("--trajectories", type=int, default=1500, help="random trajectories to train on")
     parser.add_argument("--nerf-updates", type=int, default=300)
-    parser.add_argument("--rssm-updates", type=int, default=1500)
-    parser.add_argument("--episodes", type=int, default=20, help="test episodes (the goals cycled)")
+    parser.add_argument("--rssm-updates", type=int, default=3000)
+    parser.add_argument("--episodes", type=int, default=60, help="test episodes (the goals cycled)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     for name in ("trajectories", "nerf_updates", "rssm_updates", "episodes"):
@@ -172,9 +173,9 @@ def main(argv: list[str] | None = None) -> dict:
     lo, hi = np.asarray(BOUNDS)
     center, radius = tuple((lo + hi) / 2), float(np.linalg.norm(hi - lo) / 2)
     encoder = PointNetEncoder(position_center=center, position_scale=radius / 2)
-    renderer = NeRFRenderer(ConditionalNeRF(hidden_dim=256, num_density_layers=4, scene_center=center,
+    renderer = NeRFRenderer(ConditionalNeRF(hidden_dim=128, num_density_layers=3, scene_center=center,
                                             scene_radius=radius), near=0.05, far=0.3, num_samples=32, bounds=BOUNDS)
-    train_representation(storage, encoder, renderer, args.nerf_updates, batch_size=4)
+    train_representation(storage, encoder, renderer, args.nerf_updates, batch_size=2)
     encode_storage(storage, encoder)
     world_model = DeformNetWorldModel(encoder.embedding_dim, env.action_spec.shape[-1], action_frequencies=3)
     train_dynamics(storage, world_model, args.rssm_updates, batch_size=64)

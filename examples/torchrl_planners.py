@@ -12,7 +12,7 @@ Every planner gets the checkpoint's own planning budget (horizon, iterations, ca
 and runs the same test episodes: episode ``i`` is reseeded whole with ``seed + 1000 + i`` and the goals are cycled, so
 every row, the No-op row (each episode's start state) and the Random row included, is scored on the same starts.
 
-Usage (about 2 minutes for SyntheticPoke's default run; ``deformnet-rl train task=synthetic_poke`` writes one)::
+Usage (``deformnet-rl train task=synthetic_poke`` writes a checkpoint in a few minutes; the README has a measured table)::
 
     python examples/torchrl_planners.py outputs/<run>/checkpoint.pt
     python examples/torchrl_planners.py RUN/checkpoint.pt --episodes 20 --planners cem mppi
