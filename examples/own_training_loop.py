@@ -15,7 +15,7 @@ one file. The steps are the paper's (Sec. III):
 
 The sizes are those of the recipe's SyntheticPoke defaults (``deformnet-rl train task=synthetic_poke``), which does
 the same with more: hindsight goal relabeling, the per-round diagnostics, checkpoints, and the clouds' embeddings
-refreshed as the encoder trains. Its defaults reach 0.37x the No-op cost (README, "Does it
+refreshed as the encoder trains. Its defaults reached 0.37x and 0.44x the No-op cost in two runs (README, "Does it
 learn?"); what this plain loop reaches is printed at its end, and the README gives a measured run.
 
 Usage::

@@ -14,7 +14,7 @@ every row, the No-op row (each episode's start state) and the Random row include
 
 Usage (``deformnet-rl train task=synthetic_poke`` writes a checkpoint in a few minutes; the README has a measured table)::
 
-    python examples/torchrl_planners.py outputs/<run>/checkpoint.pt
+    python examples/torchrl_planners.py results/synthetic_poke-cpu-seed0/checkpoint.pt
     python examples/torchrl_planners.py RUN/checkpoint.pt --episodes 20 --planners cem mppi
     python examples/torchrl_planners.py RUN/checkpoint.pt --json planners.json
 
