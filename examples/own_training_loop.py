@@ -9,7 +9,7 @@ one file. The steps are the paper's (Sec. III):
 3. freeze the encoder, standardise its embedding on the stored clouds and encode every stored frame;
 4. train the RSSM with :class:`~deformnet_rl.objectives.DeformNetDynamicsLoss` on ``SliceSampler`` sequences;
 5. plan with :class:`~deformnet_rl.planners.ICEMPlanner` on :class:`~deformnet_rl.world_model.DeformNetLatentEnv`
-   inside :class:`~deformnet_rl.planners.DeformNetMPCPolicy` (with the stop gate at margin 0), on the test goals;
+   (the objective: the predicted embedding's distance to the goal's) inside :class:`~deformnet_rl.planners.DeformNetMPCPolicy` (with the stop gate at margin 0), on the test goals;
    score the final Chamfer distance against doing nothing (each episode's start state) and a random policy, episode
    by episode on the same seeds.
 
@@ -65,7 +65,7 @@ def make_env(split: str, seed: int) -> TransformedEnv:
     return env
 
 
-def collect_random(env, trajectories: int, size: int) -> LazyTensorStorage:
+def collect_random(env, trajectories: int, size: int, embedding_dim: int) -> LazyTensorStorage:
     """``trajectories`` random ones, one per batch of TorchRL's collector, into one in-memory storage."""
     storage = LazyTensorStorage(size)
     buffer = TensorDictReplayBuffer(storage=storage)
@@ -73,7 +73,7 @@ def collect_random(env, trajectories: int, size: int) -> LazyTensorStorage:
                           reset_at_each_iter=True)  # policy None: uniform random actions
     for batch in tqdm(collector, total=trajectories, desc="collect (random)", unit="traj"):
         batch = batch.exclude(*UNSTORED, *[("next", k) for k in UNSTORED])
-        zeros = torch.zeros(*batch.shape, 80)  # slots for the embeddings, written after the encoder is trained
+        zeros = torch.zeros(*batch.shape, embedding_dim)  # the embeddings' slots, written once the encoder is trained
         batch.update({"embedding": zeros, "goal_embedding": zeros.clone(), ("next", "embedding"): zeros.clone()})
         buffer.extend(batch)
     collector.shutdown()
@@ -169,21 +169,27 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
 
     env = make_env("train", args.seed)
-    storage = collect_random(env, args.trajectories, args.trajectories * STEPS)
     lo, hi = np.asarray(BOUNDS)
     center, radius = tuple((lo + hi) / 2), float(np.linalg.norm(hi - lo) / 2)
-    encoder = PointNetEncoder(position_center=center, position_scale=radius / 2)
+    # the dynamics and the planner's distance see e_d alone (the recipe's dynamics.embedding_latents): with the paper's
+    # [e_d | e_a] the randomised lighting, which e_a encodes, moves the embedding's distance to the goal too
+    encoder = PointNetEncoder(position_center=center, position_scale=radius / 2, embedding_latents="deformation")
+    storage = collect_random(env, args.trajectories, args.trajectories * STEPS, encoder.embedding_dim)
     renderer = NeRFRenderer(ConditionalNeRF(hidden_dim=128, num_density_layers=3, scene_center=center,
                                             scene_radius=radius), near=0.05, far=0.3, num_samples=32, bounds=BOUNDS)
     train_representation(storage, encoder, renderer, args.nerf_updates, batch_size=2)
     encode_storage(storage, encoder)
-    world_model = DeformNetWorldModel(encoder.embedding_dim, env.action_spec.shape[-1], action_frequencies=3)
+    world_model = DeformNetWorldModel(encoder.embedding_dim, env.action_spec.shape[-1], action_frequencies=3,
+                                      reward_compare=True)
     train_dynamics(storage, world_model, args.rssm_updates, batch_size=64)
     world_model.eval()
 
     # planning: the world model as a TorchRL model env, iCEM on it, the MPC policy around both
     test_env = make_env("test", args.seed + 1000)
-    planner = ICEMPlanner(DeformNetLatentEnv(world_model, test_env.action_spec.clone()), planning_horizon=2,
+    # the objective: minus the distance of each predicted embedding to the goal's (the recipe's default; the
+    # reward head's sum, the env's default, planned worse wherever both were measured, docs/learning.md)
+    latent_env = DeformNetLatentEnv(world_model, test_env.action_spec.clone(), objective="embedding_distance")
+    planner = ICEMPlanner(latent_env, planning_horizon=2,
                           optim_steps=20, num_candidates=512, top_k=32, grad_steps=2, init_std=1.0, seed=args.seed)
     policy = DeformNetMPCPolicy(encoder.as_tensordict_module(), world_model, planner, stop_margin=0.0,
                                 gain_start="decoded")
