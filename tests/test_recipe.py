@@ -363,6 +363,7 @@ def test_compare_methods_refuses_methods_that_started_an_episode_from_different_
     assert noop_episodes(episodes)[0]["chamfer_distance"] == 0.01 and noop_episodes(episodes)[0]["steps"] == 0
 
 
+@pytest.mark.slow  # 756 s in session 57's CI (beside other runs), a quarter of the suite: -m slow runs it
 def test_ray_backend_collects_on_a_local_ray_instance(tmp_path):
     """collect.backend=ray: TorchRL's RayCollector with 2 workers on a local Ray instance, random and MPC
     trajectories, the same bookkeeping as the local backend (every trajectory once, ids 0..n-1)."""
