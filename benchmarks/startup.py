@@ -49,8 +49,10 @@ print(json.dumps({"genesis": t1 - t0, "recipe": t2 - t1, "env": t3 - t2, "total"
 
 
 def run_once(order: str, task: str) -> dict:
-    out = subprocess.run([sys.executable, "-c", _CHILD, order, task], capture_output=True, text=True, check=True,
+    out = subprocess.run([sys.executable, "-c", _CHILD, order, task], capture_output=True, text=True,
                          env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    if out.returncode != 0:  # the child's own error (Genesis missing, a scene that fails to build), not a timing
+        raise SystemExit(f"startup.py: the {order}-first process failed:\n{out.stderr.strip()[-2000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -61,6 +63,10 @@ def main() -> None:
     args = parser.parse_args()
     if args.repeats < 1:
         parser.error(f"--repeats: expected a positive count, got {args.repeats}")
+    from deformnet_envs import TASKS  # the Genesis tasks (no simulator imported here)
+
+    if args.task not in TASKS:
+        parser.error(f"--task: expected one of the Genesis tasks {list(TASKS)}, got {args.task!r}")
     run_once("genesis", args.task)  # warms Genesis's kernel cache, so neither order pays the first build
     runs = {"recipe": [], "genesis": []}
     for _ in range(args.repeats):
