@@ -5,13 +5,13 @@ When the buffer grows, only the new rows and the old rows against the goals that
 matrix must equal a full recomputation on the same pool, and the pool must stay a uniform draw of
 everything stored.
 """
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from script_runner import run_script
 from tensordict import TensorDict
 
 from deformnet_recipes.deformnet.deformnet import update_goal_pool
@@ -101,10 +101,9 @@ def test_a_rank_that_does_not_compute_takes_the_shared_matrix_and_bad_pools_are_
 
 def test_the_pool_benchmark_runs_and_checks_the_reservoir_against_the_full_matrix():
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "relabel_pool.py"
-    out = subprocess.run([sys.executable, str(script), "--states", "12", "--pool", "8", "--particles", "16",
-                          "--baseline-pairs", "4", "--growth", "12", "20"], capture_output=True, text=True, timeout=300)
+    out = run_script([sys.executable, str(script), "--states", "12", "--pool", "8", "--particles", "16",
+                      "--baseline-pairs", "4", "--growth", "12", "20"])
     assert out.returncode == 0, out.stderr
     assert "| given | 12 x 8 |" in out.stdout and "| given: 12 -> 20 |" in out.stdout
-    bad = subprocess.run([sys.executable, str(script), "--growth", "20", "12"], capture_output=True, text=True,
-                         timeout=300)
+    bad = run_script([sys.executable, str(script), "--growth", "20", "12"])
     assert bad.returncode == 2 and "--growth: expected 1 <= BEFORE < AFTER, got 20 12" in bad.stderr

@@ -12,6 +12,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_module
 from omegaconf import OmegaConf
+from script_runner import run_script
 from torchrl.envs import Transform
 
 from deformnet_recipes.deformnet import deformnet
@@ -232,8 +233,8 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     heads = (rounds[-1]["reward/spearman_within_goal_train"], rounds[-1]["encoder/goal_spearman_within_goal_train"])
     assert chosen == ("sum" if heads[0] > heads[1] else "embedding_distance")
     assert f"DeformNet's objective: {chosen} (planning.objective=auto" in (tmp_path / "evaluate_4" / "metrics.md").read_text()
-    replay = subprocess.run([sys.executable, "scripts/stop_gate.py", str(tmp_path / "evaluate_2" / "metrics.json"),
-                             "--margin", "auto"], capture_output=True, text=True, cwd=ROOT)
+    replay = run_script([sys.executable, "scripts/stop_gate.py", str(tmp_path / "evaluate_2" / "metrics.json"),
+                         "--margin", "auto"])
     assert replay.returncode == 0, replay.stderr
     assert f"gate {norm:.3g}:" in replay.stdout
     assert (tmp_path / "evaluate_2" / "metrics.md").exists()
@@ -587,48 +588,45 @@ def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dyn
         assert r["encoder/rho_minus_best_low"] <= r["encoder/rho_minus_best"] <= r["encoder/rho_minus_best_high"]
     assert vs_best["encoder/rho_minus_best"] == diag[2]["encoder/rho_minus_best"]
     script = Path(__file__).parents[1] / "scripts" / "compare_encoders.py"
-    done = subprocess.run([sys.executable, str(script), f"{tmp_path / 'checkpoint.pt'}:best",
-                           str(tmp_path / "checkpoint.pt")], capture_output=True, text=True, timeout=120)
+    done = run_script([sys.executable, str(script), f"{tmp_path / 'checkpoint.pt'}:best",
+                       str(tmp_path / "checkpoint.pt")])
     assert done.returncode == 0, done.stderr[-2000:]
     assert "rho A" in done.stdout and "B - A +0.000 [+0.000, +0.000]" in done.stdout  # round 1's encoder, twice
     for args, message in (([f"{tmp_path / 'checkpoint.pt'}:latest", str(tmp_path / "checkpoint.pt")],
                            "expected PATH or PATH:best"),
                           ([str(tmp_path / "checkpoint.pt"), str(tmp_path / "checkpoint.pt"), "--heldout",
                             str(tmp_path / "none.pt")], "no held-out trajectories at")):
-        bad = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, timeout=120)
+        bad = run_script([sys.executable, str(script), *args])
         assert bad.returncode != 0 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr[-500:]
     # a fresh held-out set from seeds the recipe never uses, then the same comparison on it
     collector = Path(__file__).parents[1] / "scripts" / "collect_heldout.py"
     fresh = tmp_path / "heldout_9000.pt"
-    made = subprocess.run([sys.executable, str(collector), str(tmp_path / "checkpoint.pt"), "--trajectories", "2",
-                           "--seed", "9000", "--out", str(fresh)], capture_output=True, text=True, timeout=120)
+    made = run_script([sys.executable, str(collector), str(tmp_path / "checkpoint.pt"), "--trajectories", "2",
+                       "--seed", "9000", "--out", str(fresh)])
     assert made.returncode == 0, made.stderr[-2000:]
     assert "2 trajectories" in made.stdout and "seeds 9000..9001" in made.stdout
     recipe_states = heldout_states(torch.load(tmp_path / "heldout.pt", weights_only=False))[1]
     fresh_states = heldout_states(torch.load(fresh, weights_only=False))[1]
     assert fresh_states.shape == recipe_states.shape  # the tiny config's 2 trajectories, from other seeds
     assert not torch.equal(fresh_states, recipe_states)
-    done = subprocess.run([sys.executable, str(script), f"{tmp_path / 'checkpoint.pt'}:best",
-                           str(tmp_path / "checkpoint.pt"), "--heldout", str(fresh)],
-                          capture_output=True, text=True, timeout=120)
+    done = run_script([sys.executable, str(script), f"{tmp_path / 'checkpoint.pt'}:best",
+                       str(tmp_path / "checkpoint.pt"), "--heldout", str(fresh)])
     assert done.returncode == 0 and f"{fresh_states.shape[0]} held-out states" in done.stdout, done.stderr[-2000:]
-    again = subprocess.run([sys.executable, str(collector), str(tmp_path / "checkpoint.pt"), "--out", str(fresh)],
-                           capture_output=True, text=True, timeout=120)
+    again = run_script([sys.executable, str(collector), str(tmp_path / "checkpoint.pt"), "--out", str(fresh)])
     assert again.returncode != 0 and "exists" in again.stderr and "Traceback" not in again.stderr
     for args, message in ((["--trajectories", "0", "--out", str(tmp_path / "h0.pt")], "--trajectories must be >= 1"),
                           (["--out", str(tmp_path / "h1.pt")], "no checkpoint at")):
         target = str(tmp_path / "checkpoint.pt") if "must be" in message else str(tmp_path / "none.pt")
-        bad = subprocess.run([sys.executable, str(collector), target, *args], capture_output=True, text=True,
-                             timeout=120)
+        bad = run_script([sys.executable, str(collector), target, *args])
         assert bad.returncode != 0 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr[-500:]
     # the imagined rung of the saved model on a larger fresh set, with intervals over its 4 trajectories
     ranker = Path(__file__).parents[1] / "scripts" / "imagined_ranking.py"
     four, out = tmp_path / "heldout_4.pt", tmp_path / "imagined.json"
-    made = subprocess.run([sys.executable, str(collector), str(tmp_path / "checkpoint.pt"), "--trajectories", "4",
-                           "--seed", "9100", "--out", str(four)], capture_output=True, text=True, timeout=120)
+    made = run_script([sys.executable, str(collector), str(tmp_path / "checkpoint.pt"), "--trajectories", "4",
+                       "--seed", "9100", "--out", str(four)])
     assert made.returncode == 0, made.stderr[-2000:]
-    done = subprocess.run([sys.executable, str(ranker), str(tmp_path / "checkpoint.pt"), "--heldout", str(four),
-                           "--samples", "200", "--json", str(out)], capture_output=True, text=True, timeout=120)
+    done = run_script([sys.executable, str(ranker), str(tmp_path / "checkpoint.pt"), "--heldout", str(four),
+                       "--samples", "200", "--json", str(out)])
     assert done.returncode == 0, done.stderr[-2000:]
     assert "4 held-out trajectories" in done.stdout and "95% bootstrap over trajectories" in done.stdout
     assert "| test (" in done.stdout and "distance − reward, imagined" in done.stdout
@@ -643,7 +641,7 @@ def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dyn
     command = [sys.executable, str(ranker), str(tmp_path / "checkpoint.pt"), "--heldout", str(four), "--samples", "0",
                "--dynamics", "ensemble", "--json", str(tmp_path / "imagined_ensemble.json")]
     for attempt in range(2):
-        done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        done = run_script(command)
         assert done.returncode == 0, done.stderr[-2000:]
         assert ("model 1/1 (ensemble)" in done.stderr) == (attempt == 0)
         assert "NeRF-dy's MLP ensemble on the run's embeddings: open-loop error / copying" in done.stdout
@@ -658,11 +656,9 @@ def test_representation_rounds_best_returns_to_the_best_round_and_refits_the_dyn
         assert both["ensemble"] == trained
     assert (tmp_path / "imagined_ranking" / "ensemble.pt").is_file()
     # the recipe's own 2 held-out trajectories: the figures, and why there is no interval
-    small = subprocess.run([sys.executable, str(ranker), str(tmp_path / "checkpoint.pt")], capture_output=True,
-                           text=True, timeout=120)
+    small = run_script([sys.executable, str(ranker), str(tmp_path / "checkpoint.pt")])
     assert small.returncode == 0 and "intervals need at least 4" in small.stdout, small.stderr[-2000:]
-    bad = subprocess.run([sys.executable, str(ranker), str(tmp_path / "none.pt")], capture_output=True, text=True,
-                         timeout=120)
+    bad = run_script([sys.executable, str(ranker), str(tmp_path / "none.pt")])
     assert bad.returncode != 0 and "no checkpoint at" in bad.stderr and "Traceback" not in bad.stderr
 
 
@@ -879,7 +875,7 @@ def _assert_script_refuses(command: list[str], cases) -> None:
     """Each ``(extra arguments, message)`` of ``cases`` appended to ``command`` fails with ``message`` on stderr and
     no traceback (the scripts' argument errors are named, not raised)."""
     for bad, message in cases:
-        refused = subprocess.run([*command, *bad], capture_output=True, text=True, cwd=ROOT)
+        refused = run_script([*command, *bad])
         assert refused.returncode != 0 and message in refused.stderr and "Traceback" not in refused.stderr, refused.stderr
 
 
@@ -892,7 +888,7 @@ def test_chosen_action_script_scores_the_planners_action_and_random_ones_on_the_
                                    f"dynamics.model={dynamics}", "dynamics.ensemble.members=2"]))
     command = [sys.executable, "scripts/chosen_action.py", str(tmp_path / "checkpoint.pt"), "--episodes", "2",
                "--candidates", "3"]
-    done = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+    done = run_script(command)
     assert done.returncode == 0, done.stderr
     assert "| first | 2 |" in done.stdout and f"dynamics {dynamics}" in done.stdout
     out = json.loads((tmp_path / "chosen_action" / "test.json").read_text())
@@ -915,15 +911,14 @@ def test_chosen_action_script_scores_the_planners_action_and_random_ones_on_the_
     if dynamics == "ensemble":
         return
     # a run's own goal order by default (this one's: cycle); --goal-order draws them instead, into a file of its own
-    drawn = subprocess.run([*command, "--goal-order", "drawn"], capture_output=True, text=True, cwd=ROOT)
+    drawn = run_script([*command, "--goal-order", "drawn"])
     assert drawn.returncode == 0, drawn.stderr
     assert (tmp_path / "chosen_action" / "test_drawn.json").is_file()
     _assert_script_refuses(command[:3], ((["--candidates", "1"], "--candidates: expected at least 2, got 1"),
                                           (["--episodes", "0"], "--episodes: expected a positive integer, got 0"),
                                           (["--override", "planning.stop_margin=1"], "expected planning.KEY=VALUE"),
                                           (["--override", "planning.nope=1"], "the run's config has no planning.nope")))
-    missing = subprocess.run([sys.executable, "scripts/chosen_action.py", str(tmp_path / "none.pt")],
-                             capture_output=True, text=True, cwd=ROOT)
+    missing = run_script([sys.executable, "scripts/chosen_action.py", str(tmp_path / "none.pt")])
     assert missing.returncode != 0 and "no checkpoint at" in missing.stderr
 
 
@@ -936,7 +931,7 @@ def test_dynamics_swap_script_closes_the_loop_with_the_mlp_ensemble_on_the_runs_
     deformnet.main(_cfg(tmp_path, ["collect.rounds=0", "diagnostics.planner_episodes=0",
                                    "evaluation.compare_oracle=false", "planning.stop_check=true"]))
     command = [sys.executable, "scripts/dynamics_swap.py", str(tmp_path / "checkpoint.pt"), "--episodes", "2"]
-    first = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+    first = run_script(command)
     assert first.returncode == 0, first.stderr
     assert "model 1/1 (ensemble)" in first.stderr and "| MLP ensemble | margin 0 + check |" in first.stdout
     assert "| the run's DeformNet (its metrics.json) | the run's |" in first.stdout
@@ -950,19 +945,17 @@ def test_dynamics_swap_script_closes_the_loop_with_the_mlp_ensemble_on_the_runs_
     assert gates["margin 0 + check"]["costs"] == gate_replay(out["episodes"], ["chamfer_distance"], 0.0,
                                                              check=True)["costs"]
     assert all(a <= b for a, b in zip(gates["margin 0 + check"]["steps"], gates["margin 0"]["steps"], strict=True))
-    again = subprocess.run([*command, "--split", "train"], capture_output=True, text=True, cwd=ROOT)
+    again = run_script([*command, "--split", "train"])
     assert again.returncode == 0 and "model 1/1" not in again.stderr, again.stderr  # the saved ensemble is reused
     assert "train goals" in again.stdout and "the run's DeformNet" not in again.stdout
-    lighter = subprocess.run([*command, "--override", "planning.optim_steps=1", "--override", "planning.top_k=2"],
-                             capture_output=True, text=True, cwd=ROOT)
+    lighter = run_script([*command, "--override", "planning.optim_steps=1", "--override", "planning.top_k=2"])
     assert lighter.returncode == 0 and "planning.optim_steps=1, planning.top_k=2" in lighter.stdout, lighter.stderr
     assert (tmp_path / "dynamics_swap" / "test_optim_steps1_top_k2.json").is_file()
     _assert_script_refuses(command[:3], ((["--episodes", "0"], "--episodes: expected a positive integer, got 0"),
                                           (["--split", "tset"], "invalid choice: 'tset'"),
                                           (["--override", "planning.stop_margin=1"], "expected planning.KEY=VALUE"),
                                           (["--override", "planning.nope=1"], "the run's config has no planning.nope")))
-    missing = subprocess.run([sys.executable, "scripts/dynamics_swap.py", str(tmp_path / "none.pt")],
-                             capture_output=True, text=True, cwd=ROOT)
+    missing = run_script([sys.executable, "scripts/dynamics_swap.py", str(tmp_path / "none.pt")])
     assert missing.returncode != 0 and "no checkpoint at" in missing.stderr
     # scripts/cd_alignment_probe.py on the same run: its encoder before and after the alignment, the buffer only read
     storage = tmp_path / "buffer" / "storage"
@@ -970,7 +963,7 @@ def test_dynamics_swap_script_closes_the_loop_with_the_mlp_ensemble_on_the_runs_
     probe = [sys.executable, "scripts/cd_alignment_probe.py", str(tmp_path / "checkpoint.pt"), "--heldout",
              str(tmp_path / "heldout.pt"), "--updates", "3", "--batch", "4", "--samples", "0", "--json",
              str(tmp_path / "probe.json")]
-    done = subprocess.run(probe, capture_output=True, text=True, cwd=ROOT)
+    done = run_script(probe)
     assert done.returncode == 0, done.stderr
     assert "| the run's |" in done.stdout and "| aligned |" in done.stdout and "3 updates of 4" in done.stdout
     assert {p: p.stat().st_mtime_ns for p in storage.rglob("*") if p.is_file()} == before
@@ -979,7 +972,7 @@ def test_dynamics_swap_script_closes_the_loop_with_the_mlp_ensemble_on_the_runs_
     for r in (figures["before"], figures["after"]):
         assert -1 <= r["embedding_cd_spearman"] <= 1 and -1 <= r["test"]["distance_gain_spearman_observed"] <= 1
     # --close-loop: a fresh RSSM on the aligned embeddings closes the loop on the run's own test episodes
-    closed = subprocess.run([*probe, "--close-loop", "--episodes", "2"], capture_output=True, text=True, cwd=ROOT)
+    closed = run_script([*probe, "--close-loop", "--episodes", "2"])
     assert closed.returncode == 0, closed.stderr
     assert "| aligned encoder + fresh RSSM |" in closed.stdout and "| the run's (its metrics.json) |" in closed.stdout
     assert "| aligned, standardisation refit |" in closed.stdout and "model 1/1 (rssm)" in closed.stderr
@@ -1006,7 +999,7 @@ def test_ensemble_gate_script_trains_members_and_replays_their_gate_on_the_open_
     before = {p: p.stat().st_mtime_ns for p in storage.rglob("*") if p.is_file()}
     command = [sys.executable, "scripts/ensemble_gate.py", str(tmp_path / "checkpoint.pt"), "--members", "1",
                "--split", "train"]
-    first = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+    first = run_script(command)
     assert first.returncode == 0, first.stderr
     assert "model 1/1 (rssm)" in first.stderr and "| + members, both heads |" in first.stdout
     assert {p: p.stat().st_mtime_ns for p in storage.rglob("*") if p.is_file()} == before
@@ -1024,13 +1017,13 @@ def test_ensemble_gate_script_trains_members_and_replays_their_gate_on_the_open_
         assert all(a <= b for a, b in zip(gates[name]["steps"], gates["gate + check (the run's)"]["steps"],
                                           strict=True))
     assert all(s == 3 for s in gates["no gate"]["steps"])
-    again = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)  # the saved members are reused
+    again = run_script(command)  # the saved members are reused
     assert again.returncode == 0, again.stderr
     assert "model 1/1" not in again.stderr
     assert json.loads((tmp_path / "ensemble_gate" / "train.json").read_text())["gates"] == gates
     # --plan min: the run's model and the member plan together; each decision logs both models' two gains, the
     # policy's gate gains are their minimum, and asking every model stops no later than the run's model alone
-    planned = subprocess.run([*command, "--plan", "min"], capture_output=True, text=True, cwd=ROOT)
+    planned = run_script([*command, "--plan", "min"])
     assert planned.returncode == 0, planned.stderr
     assert "model 1/1" not in planned.stderr and "planned on the run's model and the members (min)" in planned.stdout
     out = json.loads((tmp_path / "ensemble_gate" / "train_plan_min.json").read_text())
@@ -1049,5 +1042,5 @@ def test_ensemble_gate_script_trains_members_and_replays_their_gate_on_the_open_
     assert all(s == 3 for s in g["no gate"]["steps"])
     for bad, message in ((["--members", "0"], "--members: expected a positive integer, got 0"),
                          (["--split", "tset"], "invalid choice: 'tset'"), (["--plan", "max"], "invalid choice: 'max'")):
-        refused = subprocess.run([*command[:3], *bad], capture_output=True, text=True, cwd=ROOT)
+        refused = run_script([*command[:3], *bad])
         assert refused.returncode != 0 and message in refused.stderr

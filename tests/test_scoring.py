@@ -245,9 +245,10 @@ def test_gate_replay_stops_at_the_first_decision_without_gain_and_scores_siou_as
 
 def test_gate_calibration_plots_every_decision_and_names_a_file_without_gains(tmp_path):
     import json
-    import subprocess
     import sys
     from pathlib import Path
+
+    from script_runner import run_script
 
     root = Path(__file__).resolve().parents[1]
     sys.path.insert(0, str(root / "scripts"))
@@ -265,20 +266,17 @@ def test_gate_calibration_plots_every_decision_and_names_a_file_without_gains(tm
     good.parent.mkdir(parents=True)
     good.write_text(json.dumps({"methods": {"DeformNet": entry, "No-op": {"episodes": []}}}))
     out = tmp_path / "fig.png"
-    run = subprocess.run([sys.executable, "scripts/gate_calibration.py", str(good), "--out", str(out)],
-                         capture_output=True, text=True, cwd=root)
+    run = run_script([sys.executable, "scripts/gate_calibration.py", str(good), "--out", str(out)])
     assert run.returncode == 0, run.stderr
     assert out.stat().st_size > 5_000
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"methods": {"DeformNet": {**entry, "episodes": [{"per_step": {}}]}}}))
-    run = subprocess.run([sys.executable, "scripts/gate_calibration.py", str(bad), "--out", str(out)],
-                         capture_output=True, text=True, cwd=root)
+    run = run_script([sys.executable, "scripts/gate_calibration.py", str(bad), "--out", str(out)])
     assert run.returncode != 0 and "no 'predicted_gain'; evaluate with planning.stop_margin=-inf" in run.stderr
     # stop_gate.py --margin auto needs the recorded norm, and says so
     del entry["gate"]
     bad.write_text(json.dumps({"methods": {"DeformNet": entry, "No-op": {"episodes": entry["episodes"]}}}))
-    run = subprocess.run([sys.executable, "scripts/stop_gate.py", str(bad), "--margin", "auto"],
-                         capture_output=True, text=True, cwd=root)
+    run = run_script([sys.executable, "scripts/stop_gate.py", str(bad), "--margin", "auto"])
     assert run.returncode != 0 and "records no one_step_error_norm" in run.stderr
 
 

@@ -34,29 +34,38 @@ def test_bad_arguments_stop_before_any_run_with_the_valid_choices(argv, match, t
 
 
 def test_table_runs_every_cell_once_and_writes_table_one(tmp_path):
-    args = parse_arguments(["tasks=[synthetic_poke]", "methods=[deformnet,nerf_dy,ppo,nerf_rl,dreamer_v2]", "seeds=[0,1]",
-                            f"output_dir={tmp_path}", *CELL])
-    result = run_table(args)
+    """Every method once (each cell is its recipe in a process of its own), then DeformNet over two seeds in the
+    same folder: a table started again runs only the cells it lacks, and every number says how many seeds."""
+    every = parse_arguments(["tasks=[synthetic_poke]", "methods=[deformnet,nerf_dy,ppo,nerf_rl,dreamer_v2]",
+                             "seeds=[0]", f"output_dir={tmp_path}", *CELL])
+    result = run_table(every)
     assert result["failed"] == []
     for method in ("deformnet", "nerf_dy", "ppo", "nerf_rl", "dreamer_v2"):
-        for seed in (0, 1):
-            assert (tmp_path / "synthetic_poke" / method / f"seed{seed}" / "metrics.json").exists()
+        assert (tmp_path / "synthetic_poke" / method / "seed0" / "metrics.json").exists()
     with open(tmp_path / "table.csv") as f:
         rows = list(csv.DictReader(f))
     assert set(rows[0]) == {"task", "method", "metric", "mean", "std", "n"}
     methods = {r["method"] for r in rows}
     assert methods == {"DeformNet", "No-op", "Random", "NeRF-dy (ensemble of 2)", "PPO", "NeRF-RL", "Dreamer-V2"}
     assert {r["metric"] for r in rows} == {"chamfer_distance", "earth_movers_distance", "soft_iou"}
-    assert all(r["n"] == "2" for r in rows)  # two seeds behind every number
+    assert all(r["n"] == "1" for r in rows)
     table = (tmp_path / "table.md").read_text()
     assert "| method | synthetic_poke CD | synthetic_poke EMD | synthetic_poke SIoU |" in table
-    assert "| No-op |" in table and "2 seed(s) [0, 1]" in table and "failed" not in table
+    assert "| No-op |" in table and "1 seed(s) [0]" in table and "failed" not in table
     assert (tmp_path / "table.png").stat().st_size > 5_000
-    # a second call (a killed table started again) runs no finished cell
-    mtime = (tmp_path / "synthetic_poke" / "deformnet" / "seed0" / "metrics.json").stat().st_mtime
-    again = run_table(args)
-    assert again["stats"] == result["stats"]
-    assert (tmp_path / "synthetic_poke" / "deformnet" / "seed0" / "metrics.json").stat().st_mtime == mtime
+    # a second seed of DeformNet in the same folder runs that one cell only (a killed table started again)
+    first_cell = tmp_path / "synthetic_poke" / "deformnet" / "seed0" / "metrics.json"
+    mtime = first_cell.stat().st_mtime
+    two = run_table(parse_arguments(["tasks=[synthetic_poke]", "methods=[deformnet]", "seeds=[0,1]",
+                                     f"output_dir={tmp_path}", *CELL]))
+    assert two["failed"] == [] and first_cell.stat().st_mtime == mtime
+    assert (tmp_path / "synthetic_poke" / "deformnet" / "seed1" / "metrics.json").exists()
+    with open(tmp_path / "table.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["method"] for r in rows} == {"DeformNet", "No-op", "Random"} and all(r["n"] == "2" for r in rows)
+    assert "2 seed(s) [0, 1]" in (tmp_path / "table.md").read_text()
+    # the first table again: nothing runs, the same figures
+    assert run_table(every)["stats"] == result["stats"] and first_cell.stat().st_mtime == mtime
 
 
 def test_a_failed_cell_is_reported_with_its_log_not_dropped(tmp_path):
