@@ -16,9 +16,9 @@ dynamics:
   # disagreement (below): at cpu_long, on 20 balanced test episodes each, 0.86x (+0.14 [+0.07, +0.21]) and 0.80x
   # (+0.20 [+0.13, +0.25]) the No-op cost at seeds 1 and 2 (rule Z2, session 57), where the RSSM's balanced figures
   # were 0.97x and 0.96x with intervals reaching below zero; without the penalty the same models ended at 0.99x and
-  # 0.88x. docs/learning.md, "Pile with NeRF-dy's ensemble and its disagreement penalty". At the cpu preset (seed 0,
-  # 20 episodes, session 58): 0.92x (+0.08 [-0.02, +0.18]) against the RSSM's 1.26x. dynamics.model=rssm restores
-  # the paper's model.
+  # 0.88x. docs/learning.md, "Pile with NeRF-dy's ensemble and its disagreement penalty". At the cpu preset (20
+  # episodes, session 58): 0.92x, 0.94x and 0.91x at seeds 0, 1 and 2 (intervals +0.08 [-0.02, +0.18], +0.06 [-0.01,
+  # +0.13], +0.09 [+0.01, +0.18]); the RSSM at seed 0: 1.26x. dynamics.model=rssm restores the paper's model.
   model: ensemble
 planning:
   # each imagined step's reward less 2x the members' disagreement (chosen on the train goals in session 53)
