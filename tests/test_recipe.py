@@ -339,10 +339,9 @@ def test_train_imports_genesis_first_only_for_a_genesis_task():
 
 
 def test_the_startup_benchmark_names_an_unknown_task_and_count_before_starting_a_process():
-    bench = str(Path(__file__).resolve().parents[1] / "benchmarks" / "startup.py")
     for args, expected in ((["--task", "Nope"], "--task: expected one of the Genesis tasks"),
                            (["--repeats", "0"], "--repeats: expected a positive count, got 0")):
-        done = subprocess.run([sys.executable, bench, *args], capture_output=True, text=True, timeout=120)
+        done = run_script([sys.executable, "benchmarks/startup.py", *args])
         assert done.returncode == 2 and expected in done.stderr, done.stderr
 
 
