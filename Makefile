@@ -12,6 +12,9 @@ EXTRAS ?= dev,genesis,ray
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libglu1-mesa libosmesa6 libusb-1.0-0
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 PYTEST_ARGS ?=
+# pytest-xdist processes for `make test`; each gets 2 // workers torch threads (tests/conftest.py).
+# Measured on the 2-core machine, the same hour: 690 s on one process, 528 s on two (session 59).
+PYTEST_WORKERS ?= 2
 
 .PHONY: setup system-deps venv quickstart test lint bench bench-peers clean
 
@@ -39,7 +42,7 @@ quickstart: setup
 	$(VENV)/bin/deformnet-rl train task=pinch preset=cpu $(ARGS)
 
 test: setup
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(PY) -m pytest -n $(PYTEST_WORKERS) $(PYTEST_ARGS)
 
 lint: setup
 	$(VENV)/bin/ruff check deformnet_rl envs recipes benchmarks tests scripts examples

@@ -3,8 +3,10 @@ import os
 import pytest
 import torch
 
-# Tests run on the CPU; 2 threads match the CI machine and keep timings of parallel runs sane.
-torch.set_num_threads(int(os.environ.get("DEFORMNET_TEST_THREADS", "2")))
+# Tests run on the CPU. The CI machine has 2 cores: one process gets 2 torch threads; under pytest-xdist
+# (`make test` runs PYTEST_WORKERS processes) each worker gets its share, so the workers do not oversubscribe.
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+torch.set_num_threads(int(os.environ.get("DEFORMNET_TEST_THREADS", str(max(1, 2 // _WORKERS)))))
 
 
 @pytest.fixture(autouse=True)
