@@ -71,6 +71,39 @@ def test_short_random_trajectories_and_rotation_augmentation_errors(tmp_path):
     assert not (tmp_path / "rot" / "checkpoint.pt").exists()
 
 
+def test_scripted_trajectories_replay_the_train_goals_scripts_after_the_random_ones(tmp_path):
+    """collect.scripted: after the random trajectories, one per train goal in turn (noise 0: exactly its script,
+    then random actions); the test goals' scripts never; a bad noise stops before any work."""
+    from tensordict import TensorDict
+
+    from deformnet_envs.synthetic_poke import SyntheticPokeEnv
+
+    cfg = _cfg(tmp_path, ["collect.random_trajectories=2", "collect.scripted.trajectories=5",
+                          "collect.scripted.noise=0.0", "collect.rounds=0", "evaluation.episodes=1",
+                          "evaluation.compare_random=false", "evaluation.compare_oracle=false",
+                          "diagnostics.enabled=false"])
+    deformnet.main(cfg)
+    steps = cfg.env.max_steps
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert state["progress"]["collected"] == 7 and state["buffer_len"] == 7 * steps
+    stored = TensorDict.load_memmap(tmp_path / "buffer" / "storage")[: 7 * steps]
+    poke = SyntheticPokeEnv()
+    scripts, train = poke.goal_scripts(), poke.split_goal_names("train")
+    # every episode start of the scripted rows replays the next train goal's script, in turn (an episode that
+    # succeeds early starts the next one inside its row)
+    actions, starts = stored["action"][2 * steps:], stored["is_init"][2 * steps:].reshape(-1).nonzero().flatten()
+    assert len(starts) >= 5 and starts[0] == 0
+    for episode, start in enumerate(starts.tolist()):
+        script = torch.tensor(scripts[train[episode % len(train)]], dtype=actions.dtype)
+        n = min(len(script), len(actions) - start)
+        assert torch.allclose(actions[start:start + n], script[:n]), episode
+    test_firsts = torch.tensor([scripts[name][0] for name in scripts if name not in train])
+    assert torch.cdist(stored["action"], test_firsts).min() > 1e-3
+    with pytest.raises(SystemExit, match=r"collect.scripted.noise: expected a finite number >= 0, got -0.5"):
+        deformnet.main(_cfg(tmp_path / "bad", ["collect.scripted.trajectories=1", "collect.scripted.noise=-0.5"]))
+    assert not (tmp_path / "bad" / "checkpoint.pt").exists()
+
+
 def _assert_one_trajectory_per_row(stored, n: int, steps: int) -> None:
     """``n`` collected trajectories of ``steps`` frames, one per row: ids count up from 0 and no id is in two
     rows (slices never join two trajectories). An episode that ends early (SyntheticPoke's success, which a

@@ -175,6 +175,10 @@ class DeformableEnv(gym.Env):
             )
         return self._goals[name]
 
+    def goal_scripts(self) -> dict[str, list[list[float]]]:
+        """Every goal's script: the normalised actions that make it from the start state (the task's)."""
+        return self.task.goal_scripts()
+
     def split_goal_names(self, split: str) -> tuple[str, ...]:
         """Goal names of split ``"train"``, ``"test"`` or ``"all"``."""
         if split not in ("train", "test", "all"):

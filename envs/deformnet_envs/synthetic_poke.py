@@ -216,6 +216,10 @@ class SyntheticPokeEnv(gym.Env):
                           background=(0.35, 0.38, 0.4))
         return out["rgb"].numpy(), out["depth"].numpy().astype(np.float32)
 
+    def goal_scripts(self) -> dict[str, list[list[float]]]:
+        """Every goal's script: the normalised pokes that make it from the start state."""
+        return {name: [list(a) for a in script] for name, script in _GOALS.items()}
+
     def split_goal_names(self, split: str) -> tuple[str, ...]:
         """Goal names of split ``"train"``, ``"test"`` or ``"all"``."""
         if split not in self._splits:

@@ -50,6 +50,11 @@ collect:
                              # data; tasks with that symmetry: pinch, push, pile; deformnet_rl.augmentation)
   random_steps: null         # primitives per random trajectory (null: env.max_steps); fewer, shorter
                              # trajectories put more of the data near the start state
+  scripted:                  # exploration around the train goals' scripts (deformnet_rl.exploration), off by default
+    trajectories: 0          # after the random ones: this many trajectories, each replaying one train goal's
+                             # script (the goals in turn) with Gaussian noise on every action, then random actions;
+                             # never a test goal's script. Collected in this process, whatever collect.workers says
+    noise: 0.2               # standard deviation of that noise, in normalised action units
   rounds: 1                  # MPC data-collection rounds after the first training
   trajectories_per_round: 2
   buffer_size: 2000          # frames kept on disk (LazyMemmapStorage)

@@ -44,6 +44,7 @@ from deformnet_recipes.deformnet.deformnet_utils import (
     make_representation,
     make_representation_loss,
     make_rotation_augmenter,
+    make_script_policy,
     make_worker_env,
     make_worker_policy,
     make_world_model,
@@ -466,6 +467,13 @@ def main(cfg: DictConfig) -> dict:
                     emb_dim, progress, "collect (random)", periodic_checkpoint, augment, parallel())
         except CollectionError as err:
             raise SystemExit(f"deformnet-rl train: {err}") from None
+    # -- stage 1b (collect.scripted): trajectories around the train goals' scripts, in this process
+    scripted = cfg.collect.scripted.trajectories
+    if scripted and progress["round"] == 0 and main_rank:
+        first = cfg.collect.random_trajectories
+        script_policy = make_script_policy(cfg, env, episodes_before=max(0, progress["collected"] - first))
+        collect(env, script_policy, first + scripted, cfg.collect.random_steps or max_steps, sequences, emb_dim,
+                progress, "collect (train-goal scripts)", periodic_checkpoint, augment)
     sync_buffer()
     mark("collect_random", t0)
 
@@ -536,7 +544,8 @@ def main(cfg: DictConfig) -> dict:
             encoder.train(), renderer.train(), world_model.train()
 
     for round_ in range(progress["round"], cfg.collect.rounds + 1):
-        target_collected = cfg.collect.random_trajectories + round_ * cfg.collect.trajectories_per_round
+        target_collected = (cfg.collect.random_trajectories + cfg.collect.scripted.trajectories
+                            + round_ * cfg.collect.trajectories_per_round)
         if round_ > 0 and progress["collected"] < target_collected:
             t0 = time.perf_counter()
             if main_rank:

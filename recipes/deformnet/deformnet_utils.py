@@ -77,11 +77,11 @@ ENV_BACKENDS = ("genesis", "maniskill2")
 # Recipe task name -> the ManiSkill2 task it wraps (deformnet_envs.backends.maniskill2.TASKS).
 MANISKILL2_TASKS = {"pinch": "Pinch", "write": "Write"}
 # Entries never stored: the goal's views only serve its fused cloud, the MPC policy's latent and
-# embeddings are recomputed from the stored clouds (refresh_embeddings), and the stop gate's outputs serve the
-# evaluation only. Depth is kept (it marks the object pixels the NeRF is supervised on) and so are the
+# embeddings are recomputed from the stored clouds (refresh_embeddings), the stop gate's outputs serve the
+# evaluation only, and collect.scripted's script_step the collection only. Depth is kept (it marks the object pixels the NeRF is supervised on) and so are the
 # particles (privileged: the true costs of relabeled goals and the diagnostics, never an input of a model).
 _UNSTORED = ("goal_depth", "goal_rgb", "goal_particles", "state", "belief",
-             "previous_action", "embedding", "goal_embedding", "predicted_gain", "stop")
+             "previous_action", "embedding", "goal_embedding", "predicted_gain", "stop", "script_step")
 UNSTORED_KEYS = (*_UNSTORED, *[("next", k) for k in _UNSTORED])
 
 
@@ -122,10 +122,10 @@ def trained_models(cfg: DictConfig, state: dict, env):
 
 
 def stored_frames_bound(cfg: DictConfig) -> int:
-    """The most frames a run stores: its random trajectories (``collect.random_steps`` each) and every MPC
+    """The most frames a run stores: its random and scripted trajectories (``collect.random_steps`` each) and every MPC
     round's (``env.max_steps`` each), 4 times over with ``collect.rotation_augmentation``."""
     random_steps = cfg.collect.random_steps or cfg.env.max_steps
-    frames = (cfg.collect.random_trajectories * random_steps
+    frames = ((cfg.collect.random_trajectories + cfg.collect.scripted.trajectories) * random_steps
               + cfg.collect.rounds * cfg.collect.trajectories_per_round * cfg.env.max_steps)
     return frames * (4 if cfg.collect.rotation_augmentation else 1)
 
@@ -194,6 +194,12 @@ def validate_config(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, bool):
             raise ValueError(f"{key}: expected true or false, got {value!r}")
+    scripted = cfg.collect.scripted
+    if not isinstance(scripted.trajectories, int) or isinstance(scripted.trajectories, bool) or scripted.trajectories < 0:
+        raise ValueError(f"collect.scripted.trajectories: expected an integer >= 0, got {scripted.trajectories!r}")
+    if not isinstance(scripted.noise, (int, float)) or isinstance(scripted.noise, bool) or not (
+            math.isfinite(scripted.noise) and scripted.noise >= 0):
+        raise ValueError(f"collect.scripted.noise: expected a finite number >= 0, got {scripted.noise!r}")
     alignment = cfg.representation.cd_alignment
     if not isinstance(alignment.weight, (int, float)) or isinstance(alignment.weight, bool) or not (
             math.isfinite(alignment.weight) and alignment.weight >= 0):
@@ -621,6 +627,23 @@ def make_rotation_augmenter(cfg: DictConfig, env):
         return torch.from_numpy(task.rotated_action(action.numpy(), k))
 
     return lambda batch: [rotate_about_z(batch, k, rotate_action) for k in (1, 2, 3)]
+
+
+def make_script_policy(cfg: DictConfig, env, *, episodes_before: int = 0):
+    """``collect.scripted``: a :class:`deformnet_rl.exploration.ScriptNoisePolicy` on the task's *train* goals'
+    scripts (never a test goal's), seeded by the run's seed and ``episodes_before`` (the scripted trajectories
+    already stored), whose cycle over the goals goes on from there. A task without goal scripts is an error."""
+    from deformnet_rl.exploration import ScriptNoisePolicy
+
+    base = unwrapped_env(env)
+    if not hasattr(base, "goal_scripts"):
+        raise ValueError(f"collect.scripted.trajectories: task {cfg.task.name!r} has no goal scripts to explore around")
+    scripts = base.goal_scripts()
+    train = base.split_goal_names("train")
+    policy = ScriptNoisePolicy({name: scripts[name] for name in train}, env.action_spec,
+                               noise=cfg.collect.scripted.noise, seed=cfg.seed + 7919 * (1 + episodes_before))
+    policy.episodes = episodes_before
+    return policy
 
 
 def make_oracle_policy(cfg: DictConfig, env, *, required: bool = True):
