@@ -271,6 +271,14 @@ def test_recipe_runs_every_stage_and_writes_the_results_table(tmp_path):
     assert replay.returncode == 0, replay.stderr
     assert f"gate {norm:.3g}:" in replay.stdout
     assert (tmp_path / "evaluate_2" / "metrics.md").exists()
+    # output_dir=DIR: the evaluation goes there; a folder that holds one already is refused, and left as it was
+    evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episodes=1", "evaluation.compare_random=false",
+                                                          f"output_dir={tmp_path / 'mine'}"])
+    mine = (tmp_path / "mine" / "metrics.json").read_text()
+    assert not (tmp_path / "evaluate_5").exists()
+    with pytest.raises(ValueError, match=r"output_dir=.*mine: it already holds an evaluation \(metrics.json\)"):
+        evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episodes=1", f"output_dir={tmp_path / 'mine'}"])
+    assert (tmp_path / "mine" / "metrics.json").read_text() == mine
     with pytest.raises(ValueError, match="unknown config key 'evaluation.episods'"):
         evaluate_checkpoint(str(tmp_path / "checkpoint.pt"), ["evaluation.episods=1"])
     with pytest.raises(ValueError, match=r"evaluation.goal_split: expected one of .*got 'tset'"):

@@ -369,12 +369,14 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
     ``overrides`` are ``key=value`` strings applied to the checkpoint's config; unknown keys are errors.
     ``task=<name>`` only checks that the checkpoint was trained on that task (its models fit no other).
     Results go to ``<checkpoint folder>/evaluate/`` (``evaluate_2/``, ``evaluate_3/``, ... when taken, so one
-    evaluation never overwrites another), with ``overrides.yaml`` naming the checkpoint and the overrides,
+    evaluation never overwrites another), or to ``output_dir=DIR`` when given (a folder that already holds an
+    evaluation's ``metrics.json`` is refused), with ``overrides.yaml`` naming the checkpoint and the overrides,
     and the first episode of each method as PNG + GIF when ``evaluation.video``.
 
     Raises:
         ValueError: a malformed or unknown override, ``task=`` naming another task than the checkpoint's,
-            or a value ``validate_config`` rejects (e.g. an ``evaluation.goal_split`` that does not exist).
+            or a value ``validate_config`` rejects (e.g. an ``evaluation.goal_split`` that does not exist), or an
+            ``output_dir`` that already holds an evaluation.
     """
     import yaml
     from omegaconf import OmegaConf
@@ -405,10 +407,16 @@ def evaluate_checkpoint(checkpoint: str, overrides: list[str]) -> dict:
             raise ValueError(f"unknown config key {key!r} in override {item!r}")
         OmegaConf.update(cfg, key, yaml.safe_load(value), merge=False)  # "3" -> 3, "null" -> None, as hydra
     validate_config(cfg)
+    if any(item.split("=", 1)[0] == "output_dir" for item in overrides):
+        out = Path(cfg.output_dir)
+        if (out / "metrics.json").exists():
+            raise ValueError(f"output_dir={out}: it already holds an evaluation (metrics.json); pass another folder, "
+                             "or none for <checkpoint folder>/evaluate*/ (nothing was overwritten)")
+    else:
+        out = _free_evaluation_dir(Path(checkpoint).parent)
     env = make_env(cfg, goal_split=cfg.evaluation.goal_split, seed=cfg.seed + 1000)
     encoder, _, world_model = trained_models(cfg, state, env)
-    out = _free_evaluation_dir(Path(checkpoint).parent)
-    out.mkdir(parents=True)
+    out.mkdir(parents=True, exist_ok=True)
     (out / "overrides.yaml").write_text(yaml.safe_dump({"checkpoint": str(checkpoint), "overrides": list(overrides)}))
     results, table = compare_methods(cfg, env, encoder, world_model, method_label(cfg), strips_dir=out,
                                      rungs=state.get("diagnostics"))
