@@ -76,6 +76,7 @@ def test_the_goal_rides_through_imagination_unchanged_and_conditions_the_actor(t
     (["dreamer.updates=0"], "dreamer.updates: expected a positive integer"),
     (["dreamer.image_size=18"], "must divide by"),
     (["dreamer.imagination_horizon=0"], "dreamer.imagination_horizon"),
+    (["collect.scripted.trajectories=2"], "collect.scripted.trajectories > 0 is the model-based recipes'"),
 ])
 def test_bad_dreamer_settings_stop_before_any_work(tmp_path, extra, message):
     with pytest.raises(SystemExit, match=message):

@@ -47,6 +47,7 @@ def test_ppo_on_one_fixed_goal(tmp_path):
     (["ppo.epochs=0"], "ppo.epochs: expected a positive integer"),
     (["ppo.total_frames=2"], "less than one episode"),
     (["ppo.fixed_goal=nowhere"], "goal_split: expected 'train', 'test', 'all' or one of the goals"),
+    (["collect.scripted.trajectories=2"], "collect.scripted.trajectories > 0 is the model-based recipes'"),
 ])
 def test_bad_ppo_settings_stop_before_training(tmp_path, extra, message):
     with pytest.raises(SystemExit, match=message):

@@ -78,8 +78,9 @@ ENV_BACKENDS = ("genesis", "maniskill2")
 MANISKILL2_TASKS = {"pinch": "Pinch", "write": "Write"}
 # Entries never stored: the goal's views only serve its fused cloud, the MPC policy's latent and
 # embeddings are recomputed from the stored clouds (refresh_embeddings), the stop gate's outputs serve the
-# evaluation only, and collect.scripted's script_step the collection only. Depth is kept (it marks the object pixels the NeRF is supervised on) and so are the
-# particles (privileged: the true costs of relabeled goals and the diagnostics, never an input of a model).
+# evaluation only, and collect.scripted's script_step the collection only. Depth is kept (it marks the object
+# pixels the NeRF is supervised on) and so are the particles (privileged: the true costs of relabeled goals and
+# the diagnostics, never an input of a model).
 _UNSTORED = ("goal_depth", "goal_rgb", "goal_particles", "state", "belief",
              "previous_action", "embedding", "goal_embedding", "predicted_gain", "stop", "script_step")
 UNSTORED_KEYS = (*_UNSTORED, *[("next", k) for k in _UNSTORED])

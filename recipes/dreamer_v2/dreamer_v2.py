@@ -318,6 +318,9 @@ class DreamerV2Policy(TensorDictModuleBase):
 
 def validate_dreamer(cfg: DictConfig) -> None:
     """Reject ``dreamer.*`` values the baseline cannot run with (before any work)."""
+    if cfg.collect.scripted.trajectories:
+        raise ValueError("collect.scripted.trajectories > 0 is the model-based recipes' collection option (DeformNet, "
+                         "NeRF-dy); Dreamer-V2 collects random trajectories, then with its actor: leave it at 0")
     d = cfg.dreamer
     for key in ("updates", "batch_size", "embedding_dim", "hidden_dim", "belief_dim", "num_categoricals",
                 "num_classes", "image_size", "decoder_depth", "slow_critic_every"):

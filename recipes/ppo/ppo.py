@@ -119,6 +119,9 @@ def ppo_budget(cfg: DictConfig) -> int:
 
 def validate_ppo(cfg: DictConfig, budget: int) -> None:
     """Reject ``ppo.*`` values PPO cannot run with (before any work)."""
+    if cfg.collect.scripted.trajectories:
+        raise ValueError("collect.scripted.trajectories > 0 is the model-based recipes' collection option (DeformNet, "
+                         "NeRF-dy); PPO and NeRF-RL spend their budget on their own rollouts: leave it at 0")
     p = cfg.ppo
     for key in ("frames_per_batch", "minibatch_size", "epochs", "embedding_dim", "hidden_dim"):
         value = p[key]
