@@ -13,6 +13,7 @@ Gaussian, OU, epsilon-greedy) replays a fixed action sequence per episode, hence
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -63,7 +64,7 @@ class ScriptNoisePolicy(TensorDictModuleBase):
         self.spec = Composite(action=action_spec.clone(), script_step=Unbounded(shape=(), dtype=torch.int64))
         if not scripts:
             raise ValueError("scripts: expected at least one goal script, got none")
-        if not (float(noise) >= 0.0 and torch.isfinite(torch.tensor(float(noise)))):
+        if not (math.isfinite(float(noise)) and float(noise) >= 0.0):
             raise ValueError(f"noise: expected a finite standard deviation >= 0, got {noise!r}")
         self.names = list(scripts)
         self.scripts = []
@@ -78,13 +79,12 @@ class ScriptNoisePolicy(TensorDictModuleBase):
         self.low, self.high, self.noise = low, high, float(noise)
         self.generator = torch.Generator().manual_seed(int(seed))
         self.episodes = 0  # episodes begun: the script of episode e is scripts[e % len(scripts)]
-        self._script: torch.Tensor | None = None
-        self._step = 0
+        self._step = 0  # actions taken in the current episode
 
     @property
     def current_goal(self) -> str | None:
         """The name of the goal whose script the current episode replays (``None`` before the first)."""
-        return None if self._script is None else self.names[(self.episodes - 1) % len(self.names)]
+        return self.names[(self.episodes - 1) % len(self.names)] if self.episodes else None
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if tensordict.batch_dims > 1 or (tensordict.batch_dims == 1 and tensordict.batch_size[0] != 1):
@@ -94,18 +94,18 @@ class ScriptNoisePolicy(TensorDictModuleBase):
         if is_init is None:
             raise KeyError("ScriptNoisePolicy: the tensordict has no 'is_init' entry; append TorchRL's InitTracker() "
                            "to the env so that the policy sees where episodes start")
-        if self._script is None or bool(is_init.reshape(-1)[0]):
-            self._script = self.scripts[self.episodes % len(self.scripts)]
+        if not self.episodes or bool(is_init.reshape(-1)[0]):
             self.episodes += 1
             self._step = 0
-        scripted = self._step < len(self._script)
+        script = self.scripts[(self.episodes - 1) % len(self.scripts)]
+        scripted = self._step < len(script)
         if scripted:
-            action = self._script[self._step] + self.noise * torch.randn(self.low.shape, generator=self.generator)
+            action = script[self._step] + self.noise * torch.randn(self.low.shape, generator=self.generator)
         else:
             action = self.low + (self.high - self.low) * torch.rand(self.low.shape, generator=self.generator)
         step = torch.full(tensordict.batch_size, self._step if scripted else -1, dtype=torch.int64)
         self._step += 1
-        action = torch.minimum(torch.maximum(action, self.low), self.high)
+        action = action.clamp(self.low, self.high)
         tensordict.set("action", action.reshape(*tensordict.batch_size, *self.low.shape))
         tensordict.set("script_step", step)
         return tensordict

@@ -2,11 +2,11 @@
 repository root.
 
 A fresh interpreter spends about 8 s (7.6–8.8 s measured) importing torch, torchrl and the recipe before a
-script's first line, and the script tests started dozens of them. Here the script runs with ``runpy`` under ``__name__ == "__main__"``, with its
-own ``sys.argv``, its folder first on ``sys.path``, the repository root as the working directory, and its stdout and
-stderr captured. The exit status follows the interpreter's rules: ``SystemExit(None)`` is 0, an integer is itself,
-and a message is printed to stderr with status 1. Any other exception is not caught: the test fails with its
-traceback, as a script that crashed would make it fail.
+script's first line, and the script tests started dozens of them. Here the script runs with ``runpy`` under
+``__name__ == "__main__"``, with its own ``sys.argv``, its folder first on ``sys.path``, the repository root as the
+working directory, and its stdout and stderr captured. The exit status follows the interpreter's rules:
+``SystemExit(None)`` is 0, an integer is itself, and a message is printed to stderr with status 1. Any other
+exception is not caught: the test fails with its traceback, as a script that crashed would make it fail.
 """
 from __future__ import annotations
 
